@@ -1,0 +1,23 @@
+"""manifold_jax: Newton's method on SO(3) and the manifolds built on it, in JAX.
+
+Taylor & Kriegman, *Minimization on the Lie Group SO(3) and Related Manifolds*
+(Yale TR 9405, 1994): the objective is written in a local chart R0·exp(J(ω)) at the
+current point, its gradient and Hessian at ω = 0 give a Newton step, and a
+quaternion multiplication re-centres the chart.
+"""
+
+from ._adjoint import ImplicitAdjoint as ImplicitAdjoint
+from ._chart import value_grad_hessian as value_grad_hessian
+from ._least_squares import GaussNewton as GaussNewton, LevenbergMarquardt as LevenbergMarquardt
+from ._manifold import (
+    AbstractManifold as AbstractManifold,
+    local as local,
+    retract as retract,
+    tangent_dim as tangent_dim,
+)
+from ._minimise import least_squares as least_squares, maximise as maximise, minimise as minimise
+from ._newton import Newton as Newton
+from ._so3 import SO3 as SO3
+from ._solver import AbstractChartSolver as AbstractChartSolver
+
+__version__ = "0.1.0"

@@ -1,0 +1,166 @@
+"""The entry points: `minimise`, `maximise` and `least_squares`."""
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import PyTree
+
+from ._adjoint import ImplicitAdjoint
+from ._least_squares import LevenbergMarquardt
+from ._newton import Newton
+
+
+def _check_inputs(y0: PyTree, adjoint: optx.AbstractAdjoint) -> None:
+    for leaf in jax.tree.leaves(y0):
+        dtype = jnp.asarray(leaf).dtype
+        if jnp.issubdtype(dtype, jnp.floating) and jnp.finfo(dtype).bits < 32:
+            raise ValueError(
+                f"manifold_jax solves in float32 or float64; y0 has a {dtype} leaf, whose "
+                "precision (about 3 significant digits) cannot resolve a Newton step. "
+                "Cast y0 and args to float32."
+            )
+    if type(adjoint) is optx.ImplicitAdjoint:
+        raise ValueError(
+            "optimistix.ImplicitAdjoint differentiates the ambient condition grad f(y) = 0, "
+            "which is false at an optimum on a manifold, and gives wrong derivatives. "
+            "Use manifold_jax.ImplicitAdjoint() (the default), or "
+            "optimistix.RecursiveCheckpointAdjoint()."
+        )
+
+
+def minimise(
+    fn: Callable[[PyTree, Any], Any],
+    y0: PyTree,
+    args: PyTree = None,
+    *,
+    solver: optx.AbstractMinimiser | None = None,
+    max_steps: int | None = 256,
+    throw: bool = True,
+    adjoint: optx.AbstractAdjoint | None = None,
+    has_aux: bool = False,
+    options: dict[str, Any] | None = None,
+) -> optx.Solution:
+    """Minimise `fn(y, args)` over the manifold of `y0`.
+
+    **Arguments:**
+
+    - `fn`: the objective, `fn(y, args) -> scalar` (or `(scalar, aux)` with `has_aux`).
+    - `y0`: the starting point: an `SO3`, `SE3`, `S2`, `Line3`, an array, or any
+        pytree of them (a product manifold).
+    - `args`: data for `fn`; the solution is differentiable with respect to it.
+    - `solver`: default `mj.Newton()` (safeguarded Newton).
+    - `max_steps`: the most steps; running out is reported as
+        `optimistix.RESULTS.nonlinear_max_steps_reached`.
+    - `throw`: raise on failure (`True`), or report it in `sol.result` (`False`; use
+        this under `vmap` so that one failing problem does not stop the others).
+    - `adjoint`: how to differentiate the solution; default `mj.ImplicitAdjoint()`.
+
+    **Returns:**
+
+    An `optimistix.Solution`: `sol.value` has the type of `y0`; `sol.stats` holds
+    `num_steps`, `value` (f at the solution), `grad_norm`, `hessian` (the chart Hessian
+    at the solution), `min_eigenvalue` and `max_eigenvalue` (a negative
+    `min_eigenvalue` means a saddle, not a minimum) and `num_accepted_steps`.
+
+    ```python
+    >>> def cost(r, data):
+    ...     u, v = data
+    ...     return jnp.sum((u - r.apply(v)) ** 2)
+    >>> sol = mj.minimise(cost, mj.SO3.identity(), (u, v))
+    >>> sol.value.as_matrix(), sol.stats["num_steps"]
+    ```
+    """
+    solver = Newton() if solver is None else solver
+    adjoint = ImplicitAdjoint() if adjoint is None else adjoint
+    _check_inputs(y0, adjoint)
+    return optx.minimise(
+        fn, solver, y0, args, options, has_aux=has_aux, max_steps=max_steps, adjoint=adjoint, throw=throw
+    )
+
+
+class _Negated(eqx.Module):
+    fn: Callable
+    has_aux: bool
+
+    def __call__(self, y, args):
+        out = self.fn(y, args)
+        if self.has_aux:
+            value, aux = out
+            return -value, aux
+        return -out
+
+
+def maximise(
+    fn: Callable[[PyTree, Any], Any],
+    y0: PyTree,
+    args: PyTree = None,
+    *,
+    solver: optx.AbstractMinimiser | None = None,
+    max_steps: int | None = 256,
+    throw: bool = True,
+    adjoint: optx.AbstractAdjoint | None = None,
+    has_aux: bool = False,
+    options: dict[str, Any] | None = None,
+) -> optx.Solution:
+    """Maximise `fn(y, args)`: `minimise` on −fn, with the stats of fn itself.
+
+    `sol.stats["value"]` is the maximised value, `hessian` the Hessian of `fn` (negative
+    definite at a strict maximum); a positive `max_eigenvalue` means not a maximum.
+    Arguments as for `minimise`.
+    """
+    sol = minimise(
+        _Negated(fn, has_aux),
+        y0,
+        args,
+        solver=solver,
+        max_steps=max_steps,
+        throw=throw,
+        adjoint=adjoint,
+        has_aux=has_aux,
+        options=options,
+    )
+    stats = dict(sol.stats)
+    if "value" in stats:
+        stats["value"] = -stats["value"]
+        stats["hessian"] = -stats["hessian"]
+        stats["min_eigenvalue"], stats["max_eigenvalue"] = -stats["max_eigenvalue"], -stats["min_eigenvalue"]
+    return eqx.tree_at(lambda s: s.stats, sol, stats)
+
+
+def least_squares(
+    residual_fn: Callable[[PyTree, Any], Any],
+    y0: PyTree,
+    args: PyTree = None,
+    *,
+    solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
+    max_steps: int | None = 256,
+    throw: bool = True,
+    adjoint: optx.AbstractAdjoint | None = None,
+    has_aux: bool = False,
+    options: dict[str, Any] | None = None,
+) -> optx.Solution:
+    """Minimise ½Σ r² over the manifold of `y0`, with r = `residual_fn(y, args)` (any
+    pytree of arrays).
+
+    `solver` defaults to `mj.LevenbergMarquardt()`; `mj.GaussNewton()` or a minimiser
+    such as `mj.Newton()` (on ½Σ r²) work too. Other arguments and the returned
+    statistics as for `minimise`, with the Gauss–Newton Hessian JᵀJ in `stats`.
+    """
+    solver = LevenbergMarquardt() if solver is None else solver
+    adjoint = ImplicitAdjoint() if adjoint is None else adjoint
+    _check_inputs(y0, adjoint)
+    return optx.least_squares(
+        residual_fn,
+        solver,
+        y0,
+        args,
+        options,
+        has_aux=has_aux,
+        max_steps=max_steps,
+        adjoint=adjoint,
+        throw=throw,
+    )
