@@ -26,8 +26,8 @@ import lineax as lx
 import optimistix as optx
 from optimistix.internal import implicit_jvp
 
-from ._chart import chart_origin, pullback
-from ._manifold import retract
+from ._chart import pullback
+from ._manifold import local, retract
 
 
 def _scalar_objective(fn, solver):
@@ -45,7 +45,9 @@ def _scalar_objective(fn, solver):
 def _solve_in_chart(inputs):
     iterate, iterate_inputs = inputs
     y_star, residual = iterate(iterate_inputs)
-    return chart_origin(y_star), (y_star, residual)
+    # δ = local(y*, y*) = 0, not a constant zero: under vmap a constant primal would be
+    # unbatched while its tangent is batched, which JAX's custom_jvp cannot reconcile.
+    return local(y_star, y_star), (y_star, residual)
 
 
 def _chart_optimality(delta, residual, inputs):

@@ -121,11 +121,15 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
 
         # 1. Accept or reject y_eval.
         actual_decrease = state.f - f_eval
+        # Within a few ulps of f the decrease is rounding noise, and the ratio with it:
+        # near a minimum the Newton step predicts less than that. There the gradient,
+        # which Newton shrinks quadratically, is the reliable judge of progress.
+        noise = 16 * jnp.finfo(f_eval.dtype).eps * (jnp.abs(state.f) + jnp.abs(f_eval))
+        in_noise = state.predicted_decrease <= noise
         ratio = jnp.where(
-            state.predicted_decrease > 0,
-            actual_decrease / jnp.where(state.predicted_decrease > 0, state.predicted_decrease, 1),
-            # A zero predicted decrease means a zero step: a fit exactly as predicted.
-            jnp.where(actual_decrease >= 0, 1.0, -1.0),
+            in_noise,
+            jnp.where(jnp.linalg.norm(grad_eval) < jnp.linalg.norm(state.grad), 1.0, 0.0),
+            actual_decrease / jnp.where(in_noise, 1, state.predicted_decrease),
         )
         ratio = jnp.where(finite, ratio, -jnp.inf)
         if self.always_accept:
@@ -144,9 +148,11 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         )
         model_finite = jnp.where(accept, finite, True)
 
-        # 2. The next step, inside the chart's trusted domain.
+        # 2. The next step, inside the chart's trusted domain (pure methods take their
+        # step as it is: that is what makes them pure).
         step = self.propose(grad, hessian, radius)
-        step = step * step_limit(y, step)
+        if not self.always_accept:
+            step = step * step_limit(y, step)
         step = jnp.where(model_finite, step, 0)
         predicted = model_decrease(grad, hessian, step)
 

@@ -1,0 +1,94 @@
+"""Derivatives of solutions (the chart ImplicitAdjoint) against the derivative of the
+closed-form SVD solution and against finite differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+from wahba import wahba_cost, wahba_problems
+
+import manifold_jax as mj
+
+
+def _svd_solution(u, v, w):
+    """The Wahba minimiser in closed form, differentiable by JAX (distinct singular values)."""
+    b = jnp.einsum("k,ki,kj->ij", w, u, v)
+    left, _, right = jnp.linalg.svd(b)
+    d = jnp.linalg.det(left @ right)
+    return left @ jnp.diag(jnp.array([1.0, 1.0, d])) @ right
+
+
+def _fitted_matrix(u, v, w, solver=None, adjoint=None):
+    sol = mj.minimise(wahba_cost, mj.SO3.identity(dtype=u.dtype), (u, v, w), solver=solver, adjoint=adjoint)
+    return sol.value.as_matrix()
+
+
+@pytest.fixture(scope="module")
+def problem():
+    u, v, w = wahba_problems(1, n_points=6, noise=0.1, seed=11)
+    return jnp.asarray(u[0]), jnp.asarray(v[0]), jnp.asarray(w[0])
+
+
+@pytest.mark.parametrize("mode", ["jacfwd", "jacrev"])
+def test_solution_derivative_matches_closed_form(problem, mode):
+    u, v, w = problem
+    jac = getattr(jax, mode)
+    ours = jac(_fitted_matrix, argnums=(0, 1, 2))(u, v, w)
+    expected = jax.jacfwd(_svd_solution, argnums=(0, 1, 2))(u, v, w)
+    for a, b in zip(ours, expected):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_solution_derivative_matches_finite_differences(problem):
+    u, v, w = problem
+    direction = jax.tree.map(lambda x: jnp.asarray(np.random.default_rng(12).normal(size=x.shape)), (u, v, w))
+    h = 1e-6
+    plus = _fitted_matrix(*jax.tree.map(lambda x, d: x + h * d, (u, v, w), direction))
+    minus = _fitted_matrix(*jax.tree.map(lambda x, d: x - h * d, (u, v, w), direction))
+    _, tangent = jax.jvp(_fitted_matrix, (u, v, w), direction)
+    np.testing.assert_allclose(tangent, (plus - minus) / (2 * h), atol=1e-7)
+
+
+def test_derivative_through_a_vmapped_solve():
+    u, v, w = (jnp.asarray(x) for x in wahba_problems(6, n_points=8, noise=0.05, seed=13))
+    loss = lambda u: jnp.sum(jax.vmap(_fitted_matrix)(u, v, w) ** 3)
+    oracle = lambda u: jnp.sum(jax.vmap(_svd_solution)(u, v, w) ** 3)
+    np.testing.assert_allclose(jax.grad(loss)(u), jax.grad(oracle)(u), atol=1e-9)
+    np.testing.assert_allclose(jax.jacfwd(loss)(u), jax.grad(oracle)(u), atol=1e-9)
+
+
+def test_least_squares_derivative(problem):
+    u, v, w = problem
+
+    def fitted(u):
+        residual = lambda r, d: jnp.sqrt(d[2])[:, None] * (d[0] - r.apply(d[1]))
+        return mj.least_squares(residual, mj.SO3.identity(dtype=u.dtype), (u, v, w)).value.as_matrix()
+
+    np.testing.assert_allclose(jax.jacrev(fitted)(u), jax.jacfwd(_svd_solution)(u, v, w), atol=1e-9)
+
+
+def test_derivative_with_respect_to_closed_over_data(problem):
+    u, v, w = problem
+
+    def fitted(scale):
+        cost = lambda r, _: wahba_cost(r, (scale * u, v, w))  # u enters by closure, not args
+        return mj.minimise(cost, mj.SO3.identity(dtype=u.dtype)).value.as_matrix()
+
+    expected = jax.jacfwd(lambda s: _svd_solution(s * u + 0 * u, v, w))(1.0)
+    np.testing.assert_allclose(jax.jacfwd(fitted)(1.0), expected, atol=1e-9)
+
+
+def test_optimistix_ambient_adjoint_would_be_wrong(problem):
+    """Why this adjoint exists (DESIGN.md, measured fact 2): optimistix's differentiates
+    grad_q f = 0, which does not hold at the optimum on the sphere of unit quaternions."""
+    u, v, w = problem
+
+    def fitted_ambient(u):
+        sol = optx.minimise(wahba_cost, mj.Newton(), mj.SO3.identity(dtype=u.dtype), (u, v, w), adjoint=optx.ImplicitAdjoint())
+        return sol.value.as_matrix()
+
+    ambient = jax.jacfwd(fitted_ambient)(u)
+    expected = jax.jacfwd(_svd_solution)(u, v, w)
+    relative_error = np.linalg.norm(ambient - expected) / np.linalg.norm(expected)
+    assert not relative_error < 1e-3  # wrong (or NaN), where ours agrees to 1e-9 above

@@ -1,0 +1,42 @@
+"""Wahba problems and their closed-form solution (the SVD oracle), shared by tests."""
+
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def wahba_problems(n_problems: int, n_points: int = 20, noise: float = 0.01, seed: int = 0, near_pi: int = 0):
+    """Weighted Wahba data (u, v, w) for uniform random true rotations, the last
+    `near_pi` of them within 1e-3 rad of a half turn."""
+    rng = np.random.default_rng(seed)
+    truth = Rotation.random(n_problems, random_state=seed)
+    if near_pi:
+        axes = rng.normal(size=(near_pi, 3))
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        angles = np.pi - rng.uniform(0, 1e-3, size=(near_pi, 1))
+        truth = Rotation.concatenate([truth[: n_problems - near_pi], Rotation.from_rotvec(axes * angles)])
+    v = rng.normal(size=(n_problems, n_points, 3))
+    u = np.einsum("nij,nkj->nki", truth.as_matrix(), v)
+    u = u + noise * rng.normal(size=u.shape)
+    w = rng.uniform(0.5, 2.0, size=(n_problems, n_points))
+    return u, v, w
+
+
+def wahba_closed_form(u, v, w) -> np.ndarray:
+    """argmin_R Σ w|u − R v|²: R = U diag(1, 1, det UVᵀ) Vᵀ with B = Σ w u vᵀ = U S Vᵀ."""
+    b = np.einsum("...k,...ki,...kj->...ij", w, u, v)
+    left, _, right = np.linalg.svd(b)
+    signs = np.ones(b.shape[:-1])
+    signs[..., 2] = np.linalg.det(left @ right)
+    return left @ (signs[..., :, None] * right)
+
+
+def wahba_cost(rotation, data):
+    """Σ w|u − R v|², the objective in its direct form."""
+    u, v, w = data
+    return jnp.sum(w * jnp.sum((u - rotation.apply(v)) ** 2, axis=-1))
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The angle of the rotation aᵀb, for stacks of rotation matrices."""
+    return Rotation.from_matrix(np.swapaxes(np.asarray(a, dtype=np.float64), -1, -2) @ np.asarray(b, dtype=np.float64)).magnitude()
