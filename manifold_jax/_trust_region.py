@@ -68,7 +68,10 @@ def trust_region_step(
     # Case 2, the hard case: negative curvature, and the floor step is short; the
     # boundary is reached along the lowest eigenvector.
     hard = fits_at_floor & (lowest < 0)
-    along = jnp.sqrt(jnp.maximum(radius**2 - floor_norm**2, 0))
+    gap = radius**2 - floor_norm**2
+    # √ has an infinite derivative at 0: keep it out of the untaken branch, so that
+    # differentiating through the solver (RecursiveCheckpointAdjoint) stays NaN-free.
+    along = jnp.where(gap > 0, jnp.sqrt(jnp.where(gap > 0, gap, 1)), 0)
     hard_step = floor_step + along * eigenvectors[:, 0]
 
     # Case 3, the boundary: solve |p(σ)| = Δ for σ > floor by Newton's method from a
