@@ -9,6 +9,7 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from . import _quaternion as quaternion
 from ._manifold import AbstractManifold
+from ._misc import safe_norm
 
 
 def _floating(x: ArrayLike, dtype=None) -> Array:
@@ -169,6 +170,6 @@ class SO3(AbstractManifold):
 
 def _rotation_step_limit(rotation_tangent: Float[Array, "*batch k"], max_step: float) -> Float[Array, ""]:
     """min(1, max_step / max |ω|) over a batch of rotation-like tangent blocks."""
-    norm = jnp.linalg.norm(rotation_tangent, axis=-1)
+    norm = safe_norm(rotation_tangent)
     largest = jnp.max(norm, initial=0.0)
     return jnp.minimum(1.0, max_step / jnp.maximum(largest, max_step)).astype(rotation_tangent.dtype)

@@ -27,6 +27,7 @@ from equinox import AbstractVar
 from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
 from ._manifold import retract, step_limit, tangent_dim
+from ._misc import safe_norm
 from ._trust_region import model_decrease
 
 
@@ -128,7 +129,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         in_noise = state.predicted_decrease <= noise
         ratio = jnp.where(
             in_noise,
-            jnp.where(jnp.linalg.norm(grad_eval) < jnp.linalg.norm(state.grad), 1.0, 0.0),
+            jnp.where(safe_norm(grad_eval) < safe_norm(state.grad), 1.0, 0.0),
             actual_decrease / jnp.where(in_noise, 1, state.predicted_decrease),
         )
         ratio = jnp.where(finite, ratio, -jnp.inf)
@@ -139,7 +140,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         radius = jnp.where(
             state.first_step,
             state.radius,
-            self.next_radius(state.radius, jnp.linalg.norm(state.step), ratio),
+            self.next_radius(state.radius, safe_norm(state.step), ratio),
         )
         y, f, grad, hessian, aux = _tree_where(
             accept,
@@ -186,7 +187,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         eigenvalues = jnp.linalg.eigvalsh(state.hessian)
         stats = {
             "value": state.f,
-            "grad_norm": jnp.linalg.norm(state.grad),
+            "grad_norm": safe_norm(state.grad),
             "hessian": state.hessian,
             "min_eigenvalue": eigenvalues[0] if eigenvalues.size else jnp.zeros((), state.f.dtype),
             "max_eigenvalue": eigenvalues[-1] if eigenvalues.size else jnp.zeros((), state.f.dtype),

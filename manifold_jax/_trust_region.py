@@ -14,6 +14,8 @@ that under `vmap` no problem waits for another.
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
+from ._misc import safe_norm
+
 
 # Newton iterations on the secular equation 1/Δ − 1/|p(σ)| = 0. Started from a lower
 # bound on σ they converge monotonically and quadratically; tests/test_trust_region.py
@@ -60,7 +62,7 @@ def trust_region_step(
     # is finite only if g has no component along them.
     unbounded_at_floor = jnp.any((eigenvalues + shift_floor <= 0) & (coefficients != 0))
     floor_step = step_at(shift_floor)
-    floor_norm = jnp.linalg.norm(floor_step)
+    floor_norm = safe_norm(floor_step)
     fits_at_floor = ~unbounded_at_floor & (floor_norm <= radius)
 
     # Case 1, interior: convex model and its minimiser lies inside the region.
@@ -76,19 +78,19 @@ def trust_region_step(
 
     # Case 3, the boundary: solve |p(σ)| = Δ for σ > floor by Newton's method from a
     # lower bound, where |p(σ)| ≥ Δ, so that the iterates increase monotonically.
-    grad_norm = jnp.linalg.norm(grad)
+    grad_norm = safe_norm(grad)
     tiny = eps * (scale + grad_norm / radius) + jnp.finfo(dtype).tiny
     shift = jnp.maximum(shift_floor + tiny, grad_norm / radius - eigenvalues[-1])
     for _ in range(_SECULAR_ITERATIONS):
         denominators = eigenvalues + shift
         p_norm_sq = jnp.sum(_safe_divide(coefficients**2, denominators**2))
         q_norm_sq = jnp.sum(_safe_divide(coefficients**2, denominators**3))
-        p_norm = jnp.sqrt(p_norm_sq)
+        p_norm = jnp.sqrt(jnp.where(p_norm_sq > 0, p_norm_sq, 1)) * (p_norm_sq > 0)
         update = _safe_divide(p_norm_sq, q_norm_sq) * (p_norm - radius) / radius
         shift = shift + jnp.maximum(update, 0)
     boundary_step = step_at(shift)
     # Land exactly on the boundary (the iterates approach it from outside).
-    boundary_step = boundary_step * _safe_divide(radius, jnp.linalg.norm(boundary_step))
+    boundary_step = boundary_step * _safe_divide(radius, safe_norm(boundary_step))
 
     step = jnp.where(interior, floor_step, jnp.where(hard, hard_step, boundary_step))
     shift = jnp.where(interior | hard, shift_floor, shift)

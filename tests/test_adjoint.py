@@ -79,6 +79,14 @@ def test_derivative_with_respect_to_closed_over_data(problem):
     np.testing.assert_allclose(jax.jacfwd(fitted)(1.0), expected, atol=1e-9)
 
 
+def test_differentiating_through_the_iterations_agrees(problem):
+    """RecursiveCheckpointAdjoint backpropagates through every solver step; it is slower
+    but independent of the implicit function theorem, so it checks it."""
+    u, v, w = problem
+    unrolled = jax.jacrev(lambda u: _fitted_matrix(u, v, w, adjoint=optx.RecursiveCheckpointAdjoint()))(u)
+    np.testing.assert_allclose(unrolled, jax.jacfwd(_svd_solution)(u, v, w), atol=1e-8)
+
+
 def test_optimistix_ambient_adjoint_would_be_wrong(problem):
     """Why this adjoint exists (DESIGN.md, measured fact 2): optimistix's differentiates
     grad_q f = 0, which does not hold at the optimum on the sphere of unit quaternions."""
