@@ -11,6 +11,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, PyTree, Scalar
 
 from ._chart import residual_jacobian_aux
+from ._eigh import symmetric_eigh
 from ._solver import AbstractChartSolver
 
 
@@ -22,7 +23,7 @@ def _gauss_newton_model(fn, y, args):
 def pseudo_newton_step(grad: Float[Array, " n"], hessian: Float[Array, "n n"]) -> Float[Array, " n"]:
     """−H⁺g for a positive semidefinite H: the minimum-norm Gauss–Newton step, which
     stays finite when the residuals do not determine every direction."""
-    eigenvalues, eigenvectors = jnp.linalg.eigh(hessian)
+    eigenvalues, eigenvectors = symmetric_eigh(hessian)
     cutoff = 10 * grad.shape[0] * jnp.finfo(grad.dtype).eps * jnp.max(jnp.abs(eigenvalues))
     keep = eigenvalues > cutoff
     inverse = jnp.where(keep, 1 / jnp.where(keep, eigenvalues, 1), 0)

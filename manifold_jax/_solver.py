@@ -184,6 +184,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
 
     def postprocess(self, fn, y, aux, args, options, state: ChartSolverState, tags, result):
         del fn, args, options, tags, result
+        # Once per solve, so LAPACK (cheaper to compile than the closed form) is fine.
         eigenvalues = jnp.linalg.eigvalsh(state.hessian)
         stats = {
             "value": state.f,

@@ -14,6 +14,7 @@ that under `vmap` no problem waits for another.
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
+from ._eigh import symmetric_eigh
 from ._misc import safe_norm
 
 
@@ -44,7 +45,7 @@ def trust_region_step(
     dtype = grad.dtype
     eps = jnp.finfo(dtype).eps
     n = grad.shape[0]
-    eigenvalues, eigenvectors = jnp.linalg.eigh(hessian)
+    eigenvalues, eigenvectors = symmetric_eigh(hessian)
     scale = jnp.maximum(jnp.max(jnp.abs(eigenvalues)), jnp.max(jnp.abs(grad)))
     # Curvatures and gradient components at rounding level are exact zeros in a
     # degenerate problem (collinear vectors, a flat objective): treating them as zeros

@@ -163,7 +163,9 @@ def test_vmap_failures_are_per_problem_and_throw_raises():
     ok = np.asarray(sol.result == optx.RESULTS.successful)
     keep = np.arange(8) != 3
     assert not ok[3] and np.all(ok[keep])
-    np.testing.assert_array_equal(sol.value.wxyz[keep], clean.value.wxyz)
+    # Equal to rounding: XLA may vectorise batches of 7 and 8 differently (the
+    # bitwise check, same batch shape, is in test_edge_cases.py).
+    np.testing.assert_allclose(sol.value.wxyz[keep], clean.value.wxyz, rtol=0, atol=1e-14)
     with pytest.raises(Exception, match="[Nn]onfinite|non-finite"):
         mj.minimise(wahba_cost, mj.SO3.identity(dtype=jnp.float64), jax.tree.map(lambda x: x[3], data))
 
