@@ -49,6 +49,9 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
     atol: float | None = None
     norm: Callable[[PyTree], Scalar] = optx.max_norm
     pure: bool = False
+    # 1 rad. On 10⁴ Wahba fits from the identity 1.5 saved 0.2 steps on average and
+    # one at most, but on the paper's example (starts 0.6 rad out) its long first
+    # Newton step overshot and cost four more steps.
     initial_radius: float = 1.0
     max_radius: float = 1e6
 
