@@ -127,7 +127,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         # inside the region — a Newton step — is also accepted when it shrank the
         # gradient, which Newton does quadratically there. Measured on 10⁴ Wahba fits
         # from the identity (tests/wahba.py problems, seed 0): 12 rejected steps and
-        # at most 9–11 steps per problem before, none and at most 6 after; under vmap
+        # at most 9–11 steps per problem before, none and at most 7 after; under vmap
         # the batch pays the maximum.
         actual_decrease = state.f - f_eval
         positive = state.predicted_decrease > 0
