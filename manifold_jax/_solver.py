@@ -27,6 +27,7 @@ from equinox import AbstractVar
 from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
 from ._manifold import retract, step_limit, tangent_dim
+from ._eigh import symmetric_eigh
 from ._misc import safe_norm
 from ._trust_region import model_decrease
 
@@ -163,8 +164,12 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         # 3. Termination: the step the model asks for is within tolerance, i.e. the
         # gradient is small in the metric of the Hessian. (Not a test on the decrease
         # of f: near the optimum it is below f's rounding while the step still is not.)
+        # A step cut short by the trust radius says nothing about convergence, unless
+        # the radius itself has shrunk to rounding level (nothing is left to try).
         rtol, atol = self._tolerances(f.dtype)
-        small_step = self.norm(step) <= atol + rtol * self.norm(y)
+        cut_short = safe_norm(step) >= 0.99 * radius
+        stalled = radius <= 10 * jnp.finfo(f.dtype).eps * (1 + self.norm(y))
+        small_step = (self.norm(step) <= atol + rtol * self.norm(y)) & (~cut_short | stalled | self.always_accept)
         result = optx.RESULTS.where(model_finite, optx.RESULTS.successful, optx.RESULTS.nonfinite)
         new_state = ChartSolverState(
             first_step=jnp.array(False),
@@ -188,8 +193,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
 
     def postprocess(self, fn, y, aux, args, options, state: ChartSolverState, tags, result):
         del fn, args, options, tags, result
-        # Once per solve, so LAPACK (cheaper to compile than the closed form) is fine.
-        eigenvalues = jnp.linalg.eigvalsh(state.hessian)
+        eigenvalues, _ = symmetric_eigh(state.hessian)
         stats = {
             "value": state.f,
             "grad_norm": safe_norm(state.grad),
