@@ -6,7 +6,9 @@ current point, its gradient and Hessian at ω = 0 give a Newton step, and a
 quaternion multiplication re-centres the chart.
 """
 
+from . import objectives as objectives
 from ._adjoint import ImplicitAdjoint as ImplicitAdjoint
+from ._batch import batch_minimise as batch_minimise
 from ._chart import value_grad_hessian as value_grad_hessian
 from ._least_squares import GaussNewton as GaussNewton, LevenbergMarquardt as LevenbergMarquardt
 from ._manifold import (
