@@ -11,6 +11,7 @@ from ._adjoint import ImplicitAdjoint as ImplicitAdjoint
 from ._batch import batch_minimise as batch_minimise
 from ._chart import value_grad_hessian as value_grad_hessian
 from ._least_squares import GaussNewton as GaussNewton, LevenbergMarquardt as LevenbergMarquardt
+from ._line import Line3 as Line3
 from ._manifold import (
     AbstractManifold as AbstractManifold,
     local as local,
@@ -19,7 +20,9 @@ from ._manifold import (
 )
 from ._minimise import least_squares as least_squares, maximise as maximise, minimise as minimise
 from ._newton import Newton as Newton
+from ._se3 import SE3 as SE3
 from ._so3 import SO3 as SO3
 from ._solver import AbstractChartSolver as AbstractChartSolver
+from ._sphere import S2 as S2
 
 __version__ = "0.1.0"

@@ -1,0 +1,130 @@
+"""SE(3), rigid motions x ↦ R x + T, with the paper's product chart (eq. 10)."""
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
+
+from ._manifold import AbstractManifold
+from ._so3 import SO3, _check_last_axes, _floating
+
+
+class SE3(AbstractManifold):
+    """A rigid motion x ↦ R x + T: a rotation `rotation` (an `SO3`) and a
+    `translation` of shape (..., 3), with equal batch shapes.
+
+    The chart at ⟨R0, T0⟩ is the paper's product chart ⟨R0·exp(J(ω)), T0 + t⟩
+    (eq. 10), with tangent ξ = (ω, t) in that order: ω a rotation vector in the body
+    frame, as for `SO3`, and t a translation in the *world* frame, added to T0. (This
+    is not the exponential map of the group SE(3): rotation and translation move
+    independently, which is what the paper's derivatives assume.)
+
+    ```python
+    >>> pose = mj.SE3(mj.SO3.exp(jnp.array([0.0, 0.0, jnp.pi / 2])), jnp.array([1.0, 0.0, 0.0]))
+    >>> pose.apply(jnp.array([1.0, 0.0, 0.0]))   # ≈ [1, 1, 0]
+    >>> pose.as_matrix()                          # 4×4, last row [0, 0, 0, 1]
+    ```
+    """
+
+    rotation: SO3
+    translation: Float[Array, "*batch 3"] = eqx.field(converter=_floating)
+    tangent_dim: ClassVar[int] = 6
+
+    def __check_init__(self):
+        if hasattr(self.translation, "shape") and hasattr(self.rotation.wxyz, "shape"):
+            _check_last_axes("SE3.translation", self.translation, (3,))
+            if self.translation.shape[:-1] != self.rotation.batch_shape:
+                raise ValueError(
+                    f"SE3: the rotation has batch shape {self.rotation.batch_shape} and the "
+                    f"translation {self.translation.shape[:-1]}; they must be equal "
+                    "(broadcast them first)."
+                )
+
+    # -- constructors ---------------------------------------------------------------
+
+    @classmethod
+    def identity(cls, shape: tuple[int, ...] = (), dtype=None) -> "SE3":
+        """The identity motion, with batch `shape`; dtype defaults to JAX's float."""
+        rotation = SO3.identity(shape, dtype)
+        return cls(rotation, jnp.zeros(tuple(shape) + (3,), rotation.wxyz.dtype))
+
+    @classmethod
+    def from_matrix(cls, matrix: Float[ArrayLike, "*batch 4 4"], *, project: bool = False) -> "SE3":
+        """The motion of a 4×4 homogeneous matrix [[R, T], [0, 1]].
+
+        The rotation block is checked (or, with `project=True`, projected onto the
+        nearest rotation) as by `SO3.from_matrix`; without `project`, a last row other
+        than [0, 0, 0, 1] (beyond √eps) is refused with an error, also under jit.
+        """
+        matrix = _floating(matrix)
+        _check_last_axes("SE3.from_matrix: the matrix", matrix, (4, 4))
+        if not project:
+            expected = jnp.asarray([0, 0, 0, 1], matrix.dtype)
+            tolerance = jnp.sqrt(jnp.finfo(matrix.dtype).eps) * 10
+            bad = ~(jnp.abs(matrix[..., 3, :] - expected).max(axis=-1) <= tolerance)
+            matrix = eqx.error_if(
+                matrix,
+                jnp.any(bad),
+                "SE3.from_matrix: the last row of a homogeneous matrix must be [0, 0, 0, 1].",
+            )
+        rotation = SO3.from_matrix(matrix[..., :3, :3], project=project)
+        return cls(rotation, matrix[..., :3, 3])
+
+    @classmethod
+    def random(cls, key: PRNGKeyArray, shape: tuple[int, ...] = (), dtype=None) -> "SE3":
+        """A uniform rotation and a standard normal translation."""
+        rotation_key, translation_key = jax.random.split(key)
+        rotation = SO3.random(rotation_key, shape, dtype)
+        translation = jax.random.normal(translation_key, tuple(shape) + (3,), rotation.wxyz.dtype)
+        return cls(rotation, translation)
+
+    # -- the group ------------------------------------------------------------------
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return self.rotation.batch_shape
+
+    def as_matrix(self) -> Float[Array, "*batch 4 4"]:
+        """The homogeneous matrix [[R, T], [0, 1]]."""
+        upper = jnp.concatenate([self.rotation.as_matrix(), self.translation[..., :, None]], axis=-1)
+        last = jnp.zeros(self.batch_shape + (1, 4), upper.dtype).at[..., 3].set(1)
+        return jnp.concatenate([upper, last], axis=-2)
+
+    def apply(self, x: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
+        """R x + T."""
+        return self.rotation.apply(x) + self.translation
+
+    def inverse(self) -> "SE3":
+        """⟨Rᵀ, −Rᵀ T⟩."""
+        rotation = self.rotation.inverse()
+        return SE3(rotation, -rotation.apply(self.translation))
+
+    def __matmul__(self, other: "SE3") -> "SE3":
+        """Composition: `(a @ b).apply(x) == a.apply(b.apply(x))`."""
+        if not isinstance(other, SE3):
+            return NotImplemented
+        return SE3(self.rotation @ other.rotation, self.apply(other.translation))
+
+    # -- the chart ------------------------------------------------------------------
+
+    def retract(self, tangent: Float[Array, "*batch 6"]) -> "SE3":
+        """⟨R0·exp(J(ω)), T0 + t⟩ for ξ = (ω, t) (eq. 10)."""
+        tangent = tangent.astype(self.translation.dtype)
+        return SE3(self.rotation.retract(tangent[..., :3]), self.translation + tangent[..., 3:])
+
+    def retract_second_order(self, tangent: Float[Array, "*batch 6"]) -> "SE3":
+        # Only the rotation has a cheaper second-order form; the translation is linear.
+        tangent = tangent.astype(self.translation.dtype)
+        return SE3(self.rotation.retract_second_order(tangent[..., :3]), self.translation + tangent[..., 3:])
+
+    def local(self, other: "SE3") -> Float[Array, "*batch 6"]:
+        """ξ = (ω, t), |ω| ≤ π, with `self.retract(ξ)` equal to `other`."""
+        return jnp.concatenate(
+            [self.rotation.local(other.rotation), other.translation - self.translation], axis=-1
+        )
+
+    def step_limit(self, tangent: Float[Array, "*batch 6"]) -> Float[Array, ""]:
+        # The translation is a global chart; only the rotation block is limited.
+        return self.rotation.step_limit(tangent[..., :3])
