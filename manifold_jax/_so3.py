@@ -154,10 +154,14 @@ class SO3(AbstractManifold):
 
     def retract(self, tangent: Float[Array, "*batch 3"]) -> "SO3":
         """R0·exp(J(ω)), as q0 ⊗ q(ω) renormalised so the norm never drifts."""
+        # The point's dtype wins: in a product with a float64 array, a float32 rotation
+        # stays float32.
+        tangent = tangent.astype(self.wxyz.dtype)
         return SO3(quaternion.normalise(quaternion.multiply(self.wxyz, quaternion.exp(tangent))))
 
     def retract_second_order(self, tangent: Float[Array, "*batch 3"]) -> "SO3":
         # q0 ⊗ (1 − θ²/8, ω/2): exact to second order, no trigonometry, no square root.
+        tangent = tangent.astype(self.wxyz.dtype)
         return SO3(quaternion.multiply(self.wxyz, quaternion.exp_second_order(tangent)))
 
     def local(self, other: "SO3") -> Float[Array, "*batch 3"]:
