@@ -23,8 +23,13 @@ def _cases():
         q[1] @ np.diag([1e-8, 1.0, 1e8]) @ q[1].T,
         q[2] @ np.diag([0.0, 0.0, 1.0]) @ q[2].T,
         q[3] @ np.diag([-3.0, -3.0, -3.0 + 1e-7]) @ q[3].T,
+        # A near-multiple of I whose cross products underflow when squared in float32.
+        np.array([[2, 9.237e-10, -1.022e-09], [9.237e-10, 2, 9.362e-11], [-1.022e-09, 9.362e-11, 2]]),
     ]
-    return np.concatenate([a + np.swapaxes(a, 1, 2), np.stack(special)])
+    # Near-multiples of I: c·I plus a symmetric perturbation of relative size 1e-9.
+    e = rng.normal(size=(50, 3, 3))
+    near_identity = rng.uniform(-3, 3, size=(50, 1, 1)) * np.eye(3) + 1e-9 * (e + np.swapaxes(e, 1, 2))
+    return np.concatenate([a + np.swapaxes(a, 1, 2), np.stack(special), near_identity])
 
 
 @pytest.mark.parametrize("dtype, tolerance", [(jnp.float64, 1e-13), (jnp.float32, 5e-6)])
