@@ -134,14 +134,14 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         positive = state.predicted_decrease > 0
         ratio = jnp.where(positive, actual_decrease / jnp.where(positive, state.predicted_decrease, 1), -jnp.inf)
         # Inside the trust region *and* not cut back by step_limit: a cut step is not
-        # the Newton step, and f can rise along it while the gradient shrinks.
+        # the Newton step, and f can rise along it while the gradient shrinks. Without
+        # this test, on robust (Geman–McClure, Huber) fits such uphill steps were
+        # accepted and 3–21 % of problems 2-cycled to max_steps; with it, at most 22
+        # steps (benchmarks/variants.py, benchmarks/NOTES.md).
         newton_step = (safe_norm(state.step) < 0.99 * state.radius) & (step_limit(y, 1.01 * state.step) >= 1)
         gradient_shrank = safe_norm(grad_eval) < safe_norm(state.grad)
         # f(y) − f(y_eval) from the gradients at both ends (the trapezoid rule: exact on
         # a quadratic, and free of the cancellation that blurs the difference of f).
-        # Without this guard, on robust (Geman–McClure, Huber) fits uphill steps that
-        # shrank the gradient were accepted and 3–21 % of problems 2-cycled to
-        # max_steps (benchmarks/robust.py, benchmarks/NOTES.md).
         gradient_decrease = -0.5 * (state.grad + grad_eval) @ state.step
         ratio = jnp.where(newton_step & gradient_shrank & (gradient_decrease >= 0), jnp.maximum(ratio, 0.5), ratio)
         ratio = jnp.where(finite, ratio, -jnp.inf)
