@@ -1,62 +1,130 @@
-"""The 3×3 symmetric eigendecomposition under vmap: closed form against LAPACK.
+"""Eigendecompositions of 3×3 symmetric matrices under vmap: speed and accuracy.
 
     python benchmarks/eigh.py [--quick]
 
-Prints µs per matrix (best of 9) and the relative reconstruction error
-|VΛVᵀ − A|/|A| on random symmetric matrices plus degenerate ones.
+The trust-region step needs one per solver step (DESIGN.md: the biggest per-step
+cost). Compared: LAPACK `syevd` (`jnp.linalg.eigh`, one call per matrix on CPU), the
+library's closed form (`manifold_jax._eigh.symmetric_eigh`), the scalar-form closed
+form of `_variants.closed_form_eigh3` (Eberly 2014, written entry by entry), and
+cyclic Jacobi (`_variants.jacobi_eigh`). Accuracy on random matrices plus hard ones:
+multiples of I, double and near-double eigenvalues (gaps 1e-16…1e-4), zero,
+rank-1, and scales 1e±30; errors in units of the dtype's eps, relative to max|A|.
+Writes benchmarks/results/eigh[_quick].{json,png}.
 """
 
-import argparse
-import platform
-import time
+import _variants as variants
+from _common import (
+    best_times,
+    jax,
+    jnp,
+    np,
+    parse_args,
+    print_table,
+    random_rotations,
+    save_figure,
+    setup,
+    figure,
+    write_json,
+)
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-from manifold_jax._eigh import _eigh_3x3
-
-jax.config.update("jax_enable_x64", True)
+try:
+    from manifold_jax._eigh import symmetric_eigh as library_eigh
+except ImportError:  # an older core without it
+    library_eigh = None
 
 
-def _matrices(n: int) -> np.ndarray:
-    rng = np.random.default_rng(0)
-    a = rng.normal(size=(n, 3, 3))
+def hard_matrices(rng, count: int) -> np.ndarray:
+    """Symmetric matrices on which eigensolvers break: near-repeated spectra and more."""
+    q = random_rotations(rng, count)
+    sets = []
+    for gap in (0, 1e-16, 1e-12, 1e-8, 1e-4):
+        for base in ([2, 2, 2], [-1, 3, 3], [-3, -3, 5]):
+            d = np.array(base, float) + gap * rng.standard_normal((count, 3)) * (np.array(base) == base[1])
+            sets.append(np.einsum("nij,nj,nkj->nik", q, d, q))
+    a = rng.standard_normal((count, 3, 3))
     a = a + np.swapaxes(a, 1, 2)
-    q = np.linalg.qr(rng.normal(size=(4, 3, 3)))[0]
-    special = [
-        np.diag([1.0, 1.0, 2.0]),
-        np.eye(3),
-        np.zeros((3, 3)),
-        np.ones((3, 3)),
-        np.diag([1.0, 1 + 1e-9, 3.0]),
-        q[0] @ np.diag([-1.0, 5.0, 5.0]) @ q[0].T,
-        q[1] @ np.diag([1e-8, 1.0, 1e8]) @ q[1].T,
-        q[2] @ np.diag([0.0, 0.0, 1.0]) @ q[2].T,
-    ]
-    a[: len(special)] = special
-    return a
+    r = rng.standard_normal((count, 3))
+    sets += [np.zeros((10, 3, 3)), np.tile(7 * np.eye(3), (10, 1, 1)), np.tile(np.diag([1.0, 2, 3]), (10, 1, 1))]
+    sets += [1e30 * a, 1e-30 * a, np.einsum("ni,nj->nij", r, r)]
+    hard = np.concatenate(sets)
+    return 0.5 * (hard + np.swapaxes(hard, 1, 2))
+
+
+def errors(eigh, matrices: np.ndarray, dtype) -> dict:
+    a = jnp.asarray(matrices, dtype)
+    values, vectors = jax.jit(jax.vmap(eigh))(a)
+    values, vectors, a = (np.asarray(x, np.float64) for x in (values, vectors, a))
+    eps = float(jnp.finfo(dtype).eps)
+    scale = np.maximum(np.abs(a).max(axis=(1, 2)), np.finfo(np.float64).tiny)
+    reconstruction = np.abs(np.einsum("nij,nj,nkj->nik", vectors, values, vectors) - a).max(axis=(1, 2)) / scale
+    orthogonality = np.abs(np.einsum("nji,njk->nik", vectors, vectors) - np.eye(3)).max(axis=(1, 2))
+    value_error = np.abs(values - np.linalg.eigvalsh(a)).max(axis=1) / scale
+    return {
+        "finite": bool(np.isfinite(values).all() and np.isfinite(vectors).all()),
+        "reconstruction_eps": float(np.nanmax(reconstruction) / eps),
+        "orthogonality_eps": float(np.nanmax(orthogonality) / eps),
+        "eigenvalue_eps": float(np.nanmax(value_error) / eps),
+        "ascending": bool(np.all(np.diff(values, axis=1) >= -8 * eps * scale[:, None])),
+    }
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true")
-    n = 2_000 if parser.parse_args().quick else 10_000
-    a = jnp.asarray(_matrices(n))
-    print(f"# {platform.processor() or platform.machine()}, {jax.device_count()} device(s), jax {jax.__version__}, float64, N={n}")
-    print(f"{'method':10s} {'µs/matrix':>10s} {'max rel. error':>15s}")
-    for name, fn in [("closed", _eigh_3x3), ("lapack", jnp.linalg.eigh)]:
-        f = jax.jit(jax.vmap(fn))
-        values, vectors = jax.block_until_ready(f(a))
-        times = []
-        for _ in range(9):
-            start = time.perf_counter()
-            jax.block_until_ready(f(a))
-            times.append(time.perf_counter() - start)
-        rebuilt = np.einsum("nij,nj,nkj->nik", vectors, values, vectors)
-        scale = np.abs(np.asarray(a)).max(axis=(1, 2)) + np.finfo(float).tiny
-        error = (np.abs(rebuilt - np.asarray(a)).max(axis=(1, 2)) / scale).max()
-        print(f"{name:10s} {min(times) * 1e6 / n:10.3f} {error:15.1e}")
+    options = parse_args(__doc__.splitlines()[0])
+    n = 10_000
+    info = setup("eigh", N=n)
+    rng = np.random.default_rng(options.seed)
+    a = rng.standard_normal((n, 3, 3))
+    a = a + np.swapaxes(a, 1, 2)
+    hard = hard_matrices(rng, 200 if options.quick else 2000)
+    methods = {"LAPACK syevd (jnp.linalg.eigh)": jnp.linalg.eigh}
+    if library_eigh is not None:
+        methods["manifold_jax._eigh (closed form)"] = library_eigh
+    methods["Eberly, scalar form (_variants)"] = variants.closed_form_eigh3
+    methods["cyclic Jacobi (_variants)"] = variants.jacobi_eigh
+    rows = []
+    for dtype in (jnp.float64, jnp.float32):
+        matrices = jnp.asarray(a, dtype)
+        times = best_times(
+            {name: (jax.jit(jax.vmap(fn)), (matrices,)) for name, fn in methods.items()}, repeats=options.repeats or 9
+        )
+        for name, fn in methods.items():
+            random_errors = errors(fn, a, dtype)
+            hard_errors = errors(fn, hard, dtype)
+            rows.append(
+                {
+                    "method": name,
+                    "dtype": dtype.__name__,
+                    "us_per_matrix": times[name] / n * 1e6,
+                    "x_lapack": times[name] / times["LAPACK syevd (jnp.linalg.eigh)"],
+                    **{f"random_{k}": v for k, v in random_errors.items()},
+                    **{f"hard_{k}": v for k, v in hard_errors.items()},
+                }
+            )
+    print()
+    print_table(
+        rows,
+        [
+            ("method", "method", ""),
+            ("dtype", "dtype", ""),
+            ("us_per_matrix", "µs/matrix", "{:.3f}"),
+            ("x_lapack", "×LAPACK", "{:.2f}"),
+            ("random_reconstruction_eps", "rand |VΛVᵀ−A|/eps", "{:.1f}"),
+            ("hard_reconstruction_eps", "hard |VΛVᵀ−A|/eps", "{:.1f}"),
+            ("hard_orthogonality_eps", "hard |VᵀV−I|/eps", "{:.1f}"),
+            ("hard_eigenvalue_eps", "hard λ err/eps", "{:.1f}"),
+            ("hard_finite", "finite", ""),
+            ("hard_ascending", "sorted", ""),
+        ],
+    )
+    write_json("eigh", options.quick, {"setup": info, "rows": rows})
+
+    plt = figure()
+    fig, ax = plt.subplots(figsize=(7, 3))
+    labels = [f"{r['method']} {r['dtype']}" for r in rows][::-1]
+    ax.barh(labels, [r["us_per_matrix"] for r in rows][::-1])
+    ax.set_xlabel("µs per 3×3 matrix, vmapped over 10⁴ (best of repeats)")
+    ax.set_title(info["machine"], fontsize=8)
+    save_figure(fig, "eigh", options.quick)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,96 @@
+"""The chart derivatives through the second-order exponential (the library's
+`_chart.pullback`) against the exact exponential, on the default Wahba solve.
+
+    python benchmarks/chart_order.py [--quick]
+
+Same answers expected (g and H at ω = 0 agree, the paper's remark after eq. 9);
+measured: time per fit, compile time (caches cleared), steps, global minima, and the
+largest difference between the two solutions. Writes
+benchmarks/results/chart_order[_quick].json.
+"""
+
+import contextlib
+
+import _variants as variants
+from _common import (
+    angle_tolerance,
+    best_times,
+    closed_form_numpy,
+    compile_times,
+    jax,
+    jnp,
+    mj,
+    np,
+    parse_args,
+    print_table,
+    rotation_angle,
+    setup,
+    wahba_b_form,
+    wahba_problems,
+    write_json,
+)
+from variants import build
+
+
+def main():
+    options = parse_args(__doc__.splitlines()[0])
+    n = 1000 if options.quick else 10_000
+    info = setup("chart_order", N=n)
+    problems = wahba_problems(np.random.default_rng(options.seed), n)
+    oracle = closed_form_numpy(problems["B"])
+    charts = {"second order (library)": contextlib.nullcontext, "exact exponential": variants.exact_chart}
+    rows = []
+    for dtype in (jnp.float64, jnp.float32):
+        args = (jnp.asarray(problems["B"], dtype), jnp.asarray(problems["c"], dtype))
+        calls, results = {}, {}
+        for name, context in charts.items():
+            compiled, _ = build(context, wahba_b_form, dtype, {}, args)
+            calls[name] = (compiled, (args,))
+            results[name] = [np.asarray(x) for x in compiled(args)]
+
+            def make(context=context):
+                def solve(a):
+                    with context():
+                        return mj.minimise(wahba_b_form, mj.SO3.identity(dtype=dtype), a, throw=False).value.wxyz
+
+                return jax.vmap(solve)
+
+            results[name].append(compile_times(make, args))
+        times = best_times(calls, repeats=options.repeats or 7)
+        reference = results["second order (library)"][0]
+        for name, (rotations, steps, compiled_times) in results.items():
+            angle = rotation_angle(rotations, oracle)
+            rows.append(
+                {
+                    "chart": name,
+                    "dtype": dtype.__name__,
+                    "us_per_fit": times[name] / n * 1e6,
+                    "x_second_order": times[name] / times["second order (library)"],
+                    **compiled_times,
+                    "global_min_pct": 100 * float(np.mean(angle < angle_tolerance(dtype))),
+                    "steps_mean": float(steps.mean()),
+                    "steps_max": int(steps.max()),
+                    "max_angle_to_second_order": float(rotation_angle(rotations, reference).max()),
+                }
+            )
+    print()
+    print_table(
+        rows,
+        [
+            ("chart", "chart", ""),
+            ("dtype", "dtype", ""),
+            ("us_per_fit", "µs/fit", "{:.2f}"),
+            ("x_second_order", "×2nd order", "{:.2f}"),
+            ("trace_lower_s", "trace+lower s", "{:.2f}"),
+            ("compile_s", "compile s", "{:.2f}"),
+            ("global_min_pct", "global %", "{:.2f}"),
+            ("steps_mean", "steps", "{:.2f}"),
+            ("steps_max", "max", "{}"),
+            ("max_angle_to_second_order", "Δ angle", "{:.1e}"),
+        ],
+    )
+    write_json("chart_order", options.quick, {"setup": info, "rows": rows})
+
+
+if __name__ == "__main__":
+    main()
