@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 import manifold_jax._chart as _chart
+import manifold_jax._eigh as _eigh
 import manifold_jax._least_squares as _least_squares
 import manifold_jax._manifold as _manifold
 import manifold_jax._solver as _solver
@@ -83,102 +84,9 @@ def jacobi_eigh(
     return eigenvalues, eigenvectors
 
 
-def _cross(a, b):
-    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-
-
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def closed_form_eigh3(matrix: Float[Array, "3 3"]) -> tuple[Float[Array, " 3"], Float[Array, "3 3"]]:
-    """The eigendecomposition of a symmetric 3×3 matrix in closed form, eigenvalues
-    ascending: Eberly's robust method (*A Robust Eigensolver for 3×3 Symmetric
-    Matrices*, 2014), with its last step done by one exact 2×2 Jacobi rotation.
-
-    1. The eigenvalues by the trigonometric (Cardano) formula, after scaling by the
-       largest entry. The extreme one that is farther from the middle one is
-       accurate; the other two may not be when they nearly coincide (the arccos is
-       ill-conditioned there), so they are not used.
-    2. That extreme eigenvalue's eigenvector, as the longest cross product of two
-       rows of A − λI (which has rank 2 there unless A is a multiple of I).
-    3. A basis U, V of its orthogonal complement; the 2×2 matrix of A in it is
-       diagonalised exactly by one Jacobi rotation, giving the other two pairs.
-
-    Every step is a fixed sequence of elementwise operations (no loop, no sort), and
-    the three vectors are orthonormal by construction whatever the input.
-    """
-    dtype = matrix.dtype
-    scale = jnp.max(jnp.abs(matrix))
-    safe_scale = jnp.where(scale > 0, scale, 1)
-    a = matrix / safe_scale
-    a00, a01, a02, a11, a12, a22 = a[0, 0], a[0, 1], a[0, 2], a[1, 1], a[1, 2], a[2, 2]
-    mean = (a00 + a11 + a22) / 3
-    b00, b11, b22 = a00 - mean, a11 - mean, a22 - mean
-    p = jnp.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
-    safe_p = jnp.where(p > 0, p, 1)
-    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
-    half_det = jnp.clip(det / (2 * safe_p**3), -1, 1)
-    angle = jnp.arccos(half_det) / 3
-    # half_det ≥ 0: the largest eigenvalue is the isolated one; else the smallest.
-    largest_isolated = half_det >= 0
-    beta = jnp.where(largest_isolated, 2 * jnp.cos(angle), 2 * jnp.cos(angle + 2 * jnp.pi / 3))
-    isolated = mean + p * beta
-
-    rows = [[a00 - isolated, a01, a02], [a01, a11 - isolated, a12], [a02, a12, a22 - isolated]]
-    crosses = [_cross(rows[0], rows[1]), _cross(rows[0], rows[2]), _cross(rows[1], rows[2])]
-    norms = [_dot(c, c) for c in crosses]
-    pick_0 = (norms[0] >= norms[1]) & (norms[0] >= norms[2])
-    pick_1 = ~pick_0 & (norms[1] >= norms[2])
-    w = [jnp.where(pick_0, x, jnp.where(pick_1, y, z)) for x, y, z in zip(*crosses)]
-    # Near a multiple of I the cross products are tiny, their squares subnormal (in
-    # float32): divide by the largest component before normalising.
-    largest = jnp.maximum(jnp.maximum(jnp.abs(w[0]), jnp.abs(w[1])), jnp.abs(w[2]))
-    # A multiple of I (p = 0), or rounding to a rank-1 A − λI: any unit vector will do.
-    degenerate = ~(largest > 0) | (p == 0)
-    one, zero = jnp.ones_like(a00), jnp.zeros_like(a00)
-    w = [x / jnp.where(degenerate, 1, largest) for x in w]
-    inv = jax.lax.rsqrt(jnp.where(degenerate, 1, _dot(w, w)))
-    w = [jnp.where(degenerate, e, x * inv) for x, e in zip(w, [one, zero, zero])]
-
-    # An orthonormal basis (U, V) of w⊥, from w's two largest components.
-    use_02 = jnp.abs(w[0]) > jnp.abs(w[1])
-    u_a = [-w[2], zero, w[0]]
-    u_b = [zero, w[2], -w[1]]
-    u = [jnp.where(use_02, x, y) for x, y in zip(u_a, u_b)]
-    u_inv = jax.lax.rsqrt(_dot(u, u))
-    u = [x * u_inv for x in u]
-    v = _cross(w, u)
-
-    def apply(x):
-        return [a00 * x[0] + a01 * x[1] + a02 * x[2], a01 * x[0] + a11 * x[1] + a12 * x[2], a02 * x[0] + a12 * x[1] + a22 * x[2]]
-
-    au, av = apply(u), apply(v)
-    m00, m01, m11 = _dot(u, au), _dot(u, av), _dot(v, av)
-    nonzero = m01 != 0
-    theta = (m11 - m00) / (2 * jnp.where(nonzero, m01, 1))
-    t = jnp.where(nonzero, jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta) + jnp.sqrt(theta * theta + 1)), 0)
-    t = t.astype(dtype)
-    c = jax.lax.rsqrt(t * t + 1)
-    s = t * c
-    mu_p, mu_q = m00 - t * m01, m11 + t * m01
-    x_p = [c * x - s * y for x, y in zip(u, v)]
-    x_q = [s * x + c * y for x, y in zip(u, v)]
-    swap = mu_p > mu_q
-    mu_lo, mu_hi = jnp.where(swap, mu_q, mu_p), jnp.where(swap, mu_p, mu_q)
-    x_lo = [jnp.where(swap, y, x) for x, y in zip(x_p, x_q)]
-    x_hi = [jnp.where(swap, x, y) for x, y in zip(x_p, x_q)]
-    lam = _dot(w, apply(w))
-
-    values_low = [mu_lo, mu_hi, lam]  # the isolated eigenvalue is the largest
-    values_high = [lam, mu_lo, mu_hi]  # ... or the smallest
-    vectors_low = [x_lo, x_hi, w]
-    vectors_high = [w, x_lo, x_hi]
-    values = [jnp.where(largest_isolated, x, y) for x, y in zip(values_low, values_high)]
-    vectors = [[jnp.where(largest_isolated, x, y) for x, y in zip(col_l, col_h)] for col_l, col_h in zip(vectors_low, vectors_high)]
-    eigenvalues = jnp.stack(values) * safe_scale
-    eigenvectors = jnp.stack([jnp.stack(col) for col in vectors], axis=-1)
-    return eigenvalues, eigenvectors
+# Eberly's scalar-form eigensolver, prototyped here, is now the core's `_eigh_3x3`;
+# kept under its old name so that the variants and eigh.py still compare it.
+closed_form_eigh3 = _eigh._eigh_3x3
 
 
 def small_eigh(matrix):
