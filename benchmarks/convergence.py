@@ -25,6 +25,7 @@ from _common import (
     setup,
     figure,
     wahba_problems,
+    wahba_residuals,
     closed_form_numpy,
     rotation_angle,
     write_json,
@@ -39,12 +40,7 @@ def half_sum_squares(r, args):
     return 0.5 * jnp.sum((u - r.apply(v)) ** 2)
 
 
-def residuals(r, args):
-    u, v = args
-    return u - r.apply(v)
-
-
-def chart_solver_history(solver, fn, y0, args, steps: int, least_squares: bool):
+def chart_solver_history(solver, fn, y0, args, steps: int):
     """‖g‖ at the accepted point after each of `steps` steps of a chart solver, and
     the final point."""
     def wrapped(y, a):
@@ -87,14 +83,15 @@ def main():
     y0 = mj.SO3.identity(dtype=dtype)
 
     solvers = {
-        "Newton (trust region)": (mj.Newton(), half_sum_squares, False),
-        "Newton(pure=True)": (mj.Newton(pure=True), half_sum_squares, False),
-        "GaussNewton": (mj.GaussNewton(), residuals, True),
-        "LevenbergMarquardt": (mj.LevenbergMarquardt(), residuals, True),
+        "Newton (trust region)": (mj.Newton(), half_sum_squares),
+        "Newton(pure=True)": (mj.Newton(pure=True), half_sum_squares),
+        # The least-squares solvers take the residuals u − R v of the same objective.
+        "GaussNewton": (mj.GaussNewton(), wahba_residuals),
+        "LevenbergMarquardt": (mj.LevenbergMarquardt(), wahba_residuals),
     }
     histories, finals = {}, {}
-    for name, (solver, fn, ls) in solvers.items():
-        run = jax.jit(jax.vmap(lambda a, solver=solver, fn=fn, ls=ls: chart_solver_history(solver, fn, y0, a, STEPS, ls)))
+    for name, (solver, fn) in solvers.items():
+        run = jax.jit(jax.vmap(lambda a, solver=solver, fn=fn: chart_solver_history(solver, fn, y0, a, STEPS)))
         y, norms = run(args)
         histories[name], finals[name] = np.asarray(norms), np.asarray(y.as_matrix())
     def descent(a):
