@@ -76,14 +76,6 @@ def value_grad_hessian(
     return value, grad, hessian
 
 
-def value_grad_aux(
-    fn: Callable[[PyTree, Any], tuple[Scalar, Any]], y: PyTree, args: Any = None
-) -> tuple[Scalar, Float[Array, " n"], Any]:
-    """(f, g, aux) at ω = 0: the chart gradient alone, for first-order uses."""
-    (value, aux), grad = jax.value_and_grad(pullback(fn, y, args), has_aux=True)(chart_origin(y))
-    return value, grad, aux
-
-
 def residual_jacobian_aux(
     fn: Callable[[PyTree, Any], tuple[PyTree, Any]], y: PyTree, args: Any = None
 ) -> tuple[Float[Array, " m"], Float[Array, "m n"], Any]:
