@@ -10,6 +10,17 @@ does not hold at a constrained optimum (∇_q f is normal to the manifold there,
 zero): measured 0.1–15 % relative error in d(solution)/d(data), or a singular solve
 (`docs/design.md`, fact 2).
 
+**The linear solve.** For small tangent spaces H is formed (n forward-over-reverse
+passes) and solved by an SVD, which gives the minimum-norm answer when H is singular.
+For large ones — where the solver itself works with products H·v
+(`Newton.uses_operator`, the same threshold) — the solve is conjugate gradients on
+the operator v ↦ H v, never forming H (`NormalisedCG`). At a minimum H is positive
+semidefinite; a gauge freedom (rotation averaging's global rotation) makes it
+singular, but the right-hand side −∂g/∂θ·θ̇ then has no component along the null
+space (g vanishes along it for every θ), so the system is consistent and CG from 0,
+whose Krylov space lies in H's range, converges to the same minimum-norm answer as
+the SVD.
+
 The implementation reuses optimistix's `implicit_jvp` with the root expressed in the
 chart: the solve returns δ = 0 (a tangent vector at y*) with y* held as a constant,
 the condition is the gradient of δ ↦ f(retract(y*, δ)) — whose Jacobian at 0 is the
@@ -18,16 +29,65 @@ through the retraction.
 """
 
 import functools as ft
+from typing import Any
 
 import equinox.internal as eqxi
 import jax
+import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 from optimistix.internal import implicit_jvp
 
 from ._chart import pullback
-from ._manifold import local, retract
+from ._manifold import local, retract, tangent_dim, tangent_dtype
 from .losses import robust_cost
+
+
+class NormalisedCG(lx.AbstractLinearSolver):
+    """`lineax.CG` on the right-hand side divided by its largest entry, so that its
+    tolerances are relative to b as a whole: lineax's elementwise scale atol + rtol·|bᵢ|
+    would demand an exact zero residual wherever bᵢ = 0 with atol = 0, and an atol in
+    the objective's units would not be scale-free.
+
+    **Arguments:** `rtol`: the residual tolerance, relative to max|b| (also an absolute
+    one on the normalised problem); `max_steps`: lineax's default (10n) when None.
+    """
+
+    rtol: float
+    max_steps: int | None = None
+
+    def _cg(self) -> lx.CG:
+        return lx.CG(rtol=self.rtol, atol=self.rtol, max_steps=self.max_steps)
+
+    def init(self, operator, options):
+        return self._cg().init(operator, options)
+
+    def compute(self, state, vector, options):
+        leaves = jax.tree.leaves(vector)
+        scale = jnp.max(jnp.stack([jnp.max(jnp.abs(x), initial=0.0) for x in leaves])) if leaves else 1.0
+        scale = jax.lax.stop_gradient(jnp.where((scale > 0) & jnp.isfinite(scale), scale, 1))
+        solution, result, stats = self._cg().compute(state, jax.tree.map(lambda x: x / scale, vector), options)
+        return jax.tree.map(lambda x: x * scale, solution), result, stats
+
+    def transpose(self, state, options):
+        return self._cg().transpose(state, options)
+
+    def conj(self, state, options):
+        return self._cg().conj(state, options)
+
+    def assume_full_rank(self):
+        return True
+
+
+def _operator_solve(solver: Any, y0: Any) -> bool:
+    """Whether the adjoint solves with products H·v: when the solver itself does, or,
+    for a solver without that choice, from the same tangent dimension."""
+    from ._newton import OPERATOR_THRESHOLD
+
+    n = tangent_dim(y0)
+    if hasattr(solver, "uses_operator") and hasattr(solver, "hessian"):
+        return solver.uses_operator(n)
+    return n >= OPERATOR_THRESHOLD
 
 
 def _scalar_objective(fn, solver):
@@ -70,22 +130,37 @@ class ImplicitAdjoint(optx.AbstractAdjoint):
 
     **Arguments:**
 
-    - `linear_solver`: the `lineax` solver for H δω = −∂g/∂θ θ̇. The default, an SVD,
-        gives the minimum-norm answer when H is singular (a degenerate problem whose
-        solution is not unique), rather than NaN.
+    - `linear_solver`: the `lineax` solver for H δω = −∂g/∂θ θ̇. The default (None)
+        is an SVD of the formed H for small tangent spaces, which gives the
+        minimum-norm answer when H is singular (a degenerate problem whose solution is
+        not unique) rather than NaN, and for large ones (where `mj.Newton` uses
+        Hessian-vector products) conjugate gradients on v ↦ H v (`NormalisedCG`, to
+        √eps relative to the right-hand side), which never forms H. A `lineax.CG`
+        given here is told that H is positive semidefinite.
     """
 
-    linear_solver: lx.AbstractLinearSolver = lx.AutoLinearSolver(well_posed=False)
+    linear_solver: lx.AbstractLinearSolver | None = None
 
     def apply(self, primal_fn, rewrite_fn, inputs, tags):
         del rewrite_fn, tags  # optimistix's rewrite is the ambient condition; see above.
+        _, solver, y0, *_ = inputs
+        linear_solver = self.linear_solver
+        if linear_solver is None:
+            if _operator_solve(solver, y0):
+                eps = jnp.finfo(tangent_dtype(y0)).eps
+                linear_solver = NormalisedCG(rtol=float(eps) ** 0.5)
+            else:
+                linear_solver = lx.AutoLinearSolver(well_posed=False)
+        operator_tags = {lx.symmetric_tag}
+        if isinstance(linear_solver, (lx.CG, NormalisedCG)):
+            operator_tags.add(lx.positive_semidefinite_tag)
         inputs = inputs + (ft.partial(eqxi.while_loop, kind="lax"),)
         delta, (y_star, residual) = implicit_jvp(
             _solve_in_chart,
             _chart_optimality,
             (primal_fn, inputs),
-            frozenset({lx.symmetric_tag}),
-            self.linear_solver,
+            frozenset(operator_tags),
+            linear_solver,
         )
         y_star = jax.tree.map(jax.lax.stop_gradient, y_star)
         return retract(y_star, delta), residual

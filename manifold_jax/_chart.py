@@ -49,6 +49,16 @@ def value_grad_hessian_aux(
     return value, grad, hessian, aux
 
 
+def value_grad_aux(
+    fn: Callable[[PyTree, Any], tuple[Scalar, Any]], y: PyTree, args: Any = None
+) -> tuple[Scalar, Float[Array, " n"], Float[Array, " 0"], Any]:
+    """(f, g, ∅, aux) at ω = 0, by one reverse pass: the model of the operator path,
+    which never forms H (an empty array stands in its place; `_steihaug.chart_hvp`
+    gives its products)."""
+    (value, aux), grad = jax.value_and_grad(pullback(fn, y, args), has_aux=True)(chart_origin(y))
+    return value, grad, jnp.zeros((0,), grad.dtype), aux
+
+
 def value_grad_hessian(
     fn: Callable[[PyTree, Any], Scalar], y: PyTree, args: Any = None
 ) -> tuple[Scalar, Float[Array, " n"], Float[Array, "n n"]]:

@@ -115,7 +115,10 @@ def minimise(
     An `optimistix.Solution`: `sol.value` has the type of `y0`; `sol.stats` holds
     `num_steps`, `value` (f at the solution), `grad_norm`, `hessian` (the chart Hessian
     at the solution), `min_eigenvalue` and `max_eigenvalue` (a negative
-    `min_eigenvalue` means a saddle, not a minimum) and `num_accepted_steps`.
+    `min_eigenvalue` means a saddle, not a minimum) and `num_accepted_steps`. For large
+    tangent spaces, where `mj.Newton` works with Hessian-vector products (its
+    `hessian` argument), there is no `hessian` and the two eigenvalues are Lanczos
+    estimates.
 
     ```python
     >>> def cost(r, data):
@@ -183,7 +186,8 @@ def maximise(
     stats = dict(sol.stats)
     if "value" in stats:
         stats["value"] = -stats["value"]
-        stats["hessian"] = -stats["hessian"]
+        if "hessian" in stats:  # absent on the operator path (`mj.Newton`'s **Hessian**)
+            stats["hessian"] = -stats["hessian"]
         stats["min_eigenvalue"], stats["max_eigenvalue"] = -stats["max_eigenvalue"], -stats["min_eigenvalue"]
     return eqx.tree_at(lambda s: s.stats, sol, stats)
 

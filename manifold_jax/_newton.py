@@ -6,9 +6,19 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import PyTree, Scalar
 
-from ._chart import value_grad_hessian_aux
+from ._chart import value_grad_aux, value_grad_hessian_aux
+from ._manifold import tangent_dim
 from ._solver import AbstractChartSolver
 from ._trust_region import newton_step, trust_region_step
+
+# The tangent dimension from which `Newton(hessian="auto")` works with Hessian-vector
+# products (Steihaug–Toint CG) instead of a dense H: where, on a rotation-averaging
+# objective, a dense step started to cost more than a CG step
+# (`python benchmarks/hessian_operator.py`; figures in benchmarks/NOTES.md,
+# "dense or operator").
+OPERATOR_THRESHOLD = 300
+
+_HESSIAN_CHOICES = ("auto", "dense", "operator")
 
 
 class Newton(AbstractChartSolver, optx.AbstractMinimiser):
@@ -32,12 +42,33 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
     has `norm(step) ≤ atol + rtol·norm(y)` and the model is convex there (see
     `AbstractChartSolver` for what `successful` guarantees).
 
+    **Hessian.** A dense H costs n derivative passes and an n×n eigendecomposition per
+    step, so for large tangent spaces (thousands of rotations or poses in one
+    objective) the solver uses H only through products H·v (forward-over-reverse),
+    never forming it: the step is Steihaug–Toint truncated CG in the same Euclidean
+    trust region, preconditioned by estimates of the per-variable diagonal blocks
+    (`manifold_jax/_steihaug.py`), with the same acceptance and radius rules. The
+    evidence of a minimum is then Krylov-subspace evidence, weaker than the dense
+    path's: the CG Newton step is within tolerance with its residual test met, CG met
+    no negative curvature along g's Krylov space, and a Lanczos estimate of the
+    smallest eigenvalue (from a fixed start, independent of g) is not negative beyond
+    rounding. A saddle whose negative curvature neither Krylov space reaches within
+    its steps would pass; the dense path sees every eigenvalue. A singular H with
+    no slope along its null space (a gauge freedom: rotation averaging's global
+    rotation) converges as on the dense path. `sol.stats` then has no `hessian`, and
+    `min_eigenvalue`/`max_eigenvalue` are Lanczos estimates.
+
     **Arguments:**
 
     - `rtol`, `atol`: tolerances on the step; `None` (default) means 1e-10 in float64
         and 1e-5 in float32.
     - `norm`: the norm of tangent vectors and points, default `optimistix.max_norm`.
     - `pure`: take the paper's unsafeguarded step −H⁻¹g.
+    - `hessian`: `"dense"` (H formed and diagonalised), `"operator"` (products H·v
+        only, see **Hessian**), or `"auto"` (default): the operator from a tangent
+        dimension of `OPERATOR_THRESHOLD` on, decided at trace time, so that under
+        `jax.vmap` of many small problems the dense path remains. `pure=True` is dense.
+    - `cg_max_steps`: the most CG iterations per step on the operator path (default 2n + 10).
     - `initial_radius`: the first trust radius (radians for a rotation).
     - `max_radius`: the largest trust radius.
     - `accept_cutoff`, `low_cutoff`, `high_cutoff`, `low_constant`, `high_constant`:
@@ -57,6 +88,8 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
     atol: float | None = None
     norm: Callable[[PyTree], Scalar] = optx.max_norm
     pure: bool = False
+    hessian: str = "auto"
+    cg_max_steps: int | None = None
     # 1 rad. On 10⁴ Wahba fits from the identity 1.5 saved 0.2 steps on average and
     # one at most, but on the paper's example (starts 0.6 rad out) its long first
     # Newton step overshot and cost four more steps.
@@ -68,11 +101,28 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
     low_constant: float = 0.25
     high_constant: float = 2.0
 
+    def __check_init__(self):
+        if self.hessian not in _HESSIAN_CHOICES:
+            raise ValueError(f"Newton(hessian=...) must be one of {_HESSIAN_CHOICES}; got {self.hessian!r}.")
+        if self.pure and self.hessian == "operator":
+            raise ValueError("Newton(pure=True) takes the dense step -H⁻¹g; use hessian='dense' or 'auto'.")
+        if self.cg_max_steps is not None and (
+            isinstance(self.cg_max_steps, bool) or not isinstance(self.cg_max_steps, int) or self.cg_max_steps < 1
+        ):
+            raise ValueError(f"cg_max_steps must be a positive integer or None; got {self.cg_max_steps!r}.")
+
     @property
     def always_accept(self) -> bool:
         return self.pure
 
+    def uses_operator(self, n: int) -> bool:
+        if self.pure or self.hessian == "dense":
+            return False
+        return self.hessian == "operator" or n >= OPERATOR_THRESHOLD
+
     def model(self, fn, y, args):
+        if self.uses_operator(tangent_dim(y)):
+            return value_grad_aux(fn, y, args)
         return value_grad_hessian_aux(fn, y, args)
 
     def propose(self, grad, hessian, spectrum, radius):

@@ -40,6 +40,15 @@ from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 from ._eigh import symmetric_eigh
 from ._manifold import retract, step_limit, tangent_dim, tangent_dtype
 from ._misc import safe_divide, safe_norm, scaled_norm, tree_where
+from ._steihaug import (
+    BlockPreconditioner,
+    block_diagonal,
+    block_index,
+    chart_hvp,
+    lanczos_extremes,
+    random_sign_weights,
+    steihaug,
+)
 from ._trust_region import (
     Spectrum,
     condition_number,
@@ -75,13 +84,17 @@ class ChartSolverState(eqx.Module):
 
     `proposed_is_newton` says whether `proposed` is the model's own minimiser, uncut
     by the radius or a chart's `step_limit` (see the acceptance rule in `step`).
+
+    `hessian` is the chart Hessian (n, n) on the dense path and an empty array on the
+    operator path, which never forms it (its products are recomputed from `fn`,
+    `args` and `y` inside `step`).
     """
 
     first_step: Bool[Array, ""]
     y_eval: PyTree
     f: Scalar
     grad: Float[Array, " n"]
-    hessian: Float[Array, "n n"]
+    hessian: Float[Array, "n n"] | Float[Array, " 0"]
     aux: Any
     proposed: Float[Array, " n"]
     proposed_is_newton: Bool[Array, ""]
@@ -91,6 +104,17 @@ class ChartSolverState(eqx.Module):
     terminate: Bool[Array, ""]
     result: optx.RESULTS
     num_accepted_steps: Int[Array, ""]
+
+
+class _Plan(eqx.Module):
+    """What steps 2–3 of `AbstractChartSolver.step` decide at the accepted point."""
+
+    converged: Bool[Array, ""]
+    newton_norm: Scalar
+    proposed: Float[Array, " n"]
+    is_newton: Bool[Array, ""]
+    predicted_decrease: Scalar
+    finite: Bool[Array, ""]
 
 
 class AbstractChartSolver(optx.AbstractIterativeSolver):
@@ -129,6 +153,12 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
     def next_radius(self, radius: Scalar, step_norm: Scalar, ratio: Scalar) -> Scalar:
         """The radius after a step whose actual/predicted decrease was `ratio`."""
 
+    def uses_operator(self, n: int) -> bool:
+        """Whether the model's Hessian is used only through products H·v (the
+        Steihaug–Toint path) at tangent dimension `n`; False: a dense n×n H."""
+        del n
+        return False
+
     def _tolerances(self, dtype) -> tuple[float, float]:
         rtol = default_tolerance(dtype) if self.rtol is None else self.rtol
         atol = default_tolerance(dtype) if self.atol is None else self.atol
@@ -144,7 +174,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             y_eval=y,
             f=zero,
             grad=jnp.zeros((n,), dtype),
-            hessian=jnp.zeros((n, n), dtype),
+            hessian=jnp.zeros((0,) if self.uses_operator(n) else (n, n), dtype),
             aux=jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct),
             proposed=jnp.zeros((n,), dtype),
             proposed_is_newton=jnp.array(False),
@@ -181,7 +211,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         ratio = jnp.where(newton_worked, jnp.maximum(ratio, 0.5), ratio)
         return jnp.where(finite, ratio, -jnp.inf)
 
-    def _at_rounding_floor(self, y, spectrum, newton_norm, previous_newton_norm, dtype, tolerance) -> Bool[Array, ""]:
+    def _at_rounding_floor(self, y, condition, newton_norm, previous_newton_norm, dtype, tolerance) -> Bool[Array, ""]:
         """Whether the Newton step has stopped shrinking at the rounding level of an
         ill-conditioned problem, below the tolerance's reach.
 
@@ -196,9 +226,80 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         the answers that stop here are closer than a float64 SVD of the same data
         (`python benchmarks/conditioning.py`, benchmarks/NOTES.md).
         """
-        floor = jnp.finfo(dtype).eps * condition_number(spectrum) * (1 + self.norm(y))
+        floor = jnp.finfo(dtype).eps * condition * (1 + self.norm(y))
         floor = jnp.minimum(floor, jnp.sqrt(tolerance))
         return (newton_norm <= floor) & (newton_norm >= 0.5 * previous_newton_norm)
+
+    def _dense_plan(self, fn, y, args, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
+        """Steps 2–3 from the dense model: diagonalise H once and read off the Newton
+        step, the evidence of a minimum and the trust-region step."""
+        del fn, args
+        spectrum = model_spectrum(grad, hessian, 1 + self.norm(y))
+        newton_norm = self.norm(newton_step(spectrum))
+        at_floor = self._at_rounding_floor(
+            y, condition_number(spectrum), newton_norm, state.newton_norm, dtype, tolerance
+        )
+        converged = is_converged(spectrum, (newton_norm <= tolerance) | at_floor)
+        proposed, is_newton = self.propose(grad, hessian, spectrum, radius)
+        if not self.always_accept:
+            limit = step_limit(y, proposed)
+            proposed, is_newton = proposed * limit, is_newton & (limit >= 1)
+        decrease = model_decrease(grad, hessian, proposed)
+        return _Plan(converged, newton_norm, proposed, is_newton, decrease, jnp.array(True))
+
+    def _operator_plan(self, fn, y, args, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
+        """Steps 2–3 from products H·v only (`_steihaug.py`), with the dense path's
+        semantics: the step is the Steihaug–Toint CG step; the Newton step is that CG
+        solution when it ends inside the region with its residual test met and no
+        negative curvature; and a point is a minimum when that Newton step is within
+        tolerance (or at the rounding floor), and a Lanczos estimate of H's smallest
+        eigenvalue from a fixed start is not negative beyond rounding.
+
+        What this evidence is: CG sees H only on the Krylov space of g, so "no negative
+        curvature" is a statement about that space; the Lanczos run from a start
+        independent of g covers another Krylov space, and its smallest Ritz value is
+        an upper bound on λmin(H) that converges to it, not a certificate. The dense
+        path's evidence uses every eigenvalue.
+        """
+        del hessian
+        n = grad.shape[0]
+        length = 1 + self.norm(y)
+        _, hvp = chart_hvp(fn, y, args)
+        index = block_index(y)
+        blocks = block_diagonal(hvp, index, random_sign_weights(index.shape[0], dtype=grad.dtype), n, grad.dtype)
+        curvature_scale = jnp.max(jnp.abs(blocks), initial=0.0)
+        result = steihaug(
+            hvp,
+            grad,
+            radius,
+            precondition=BlockPreconditioner.from_blocks(index, blocks),
+            max_steps=getattr(self, "cg_max_steps", None),
+            curvature_scale=curvature_scale,
+            length=length,
+        )
+        newton_norm = jnp.where(result.interior, self.norm(result.step), jnp.inf)
+        cap = jnp.sqrt(tolerance)
+        # The residual must be small against g as well, or the Newton step is not
+        # known to its own size (a slope along a flat direction leaves a residual
+        # that CG cannot remove).
+        solved = result.residual_norm <= jnp.maximum(cap * safe_norm(grad), result.rounding)
+        candidate = result.interior & solved & (newton_norm <= jnp.maximum(tolerance, cap))
+
+        def evidence():
+            smallest, largest, smallest_positive = lanczos_extremes(hvp, n, grad.dtype)
+            convex = smallest >= -n * jnp.finfo(grad.dtype).eps * jnp.abs(largest)
+            condition = safe_divide(jnp.abs(largest), smallest_positive)
+            condition = jnp.where(jnp.isfinite(smallest_positive), condition, 1)
+            at_floor = self._at_rounding_floor(y, condition, newton_norm, state.newton_norm, dtype, tolerance)
+            return convex & ((newton_norm <= tolerance) | at_floor)
+
+        converged = jax.lax.cond(candidate, evidence, lambda: jnp.array(False))
+        proposed, is_newton = result.step, result.interior
+        limit = step_limit(y, proposed)
+        proposed, is_newton = proposed * limit, is_newton & (limit >= 1)
+        decrease = -(limit * result.grad_dot_step + 0.5 * limit**2 * result.curvature)
+        finite = jnp.all(jnp.isfinite(blocks)) & jnp.all(jnp.isfinite(result.step)) & jnp.isfinite(decrease)
+        return _Plan(converged, newton_norm, proposed, is_newton, decrease, finite)
 
     def step(self, fn, y, args, options, state: ChartSolverState, tags):
         del options, tags
@@ -219,34 +320,25 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             (y, state.f, state.grad, state.hessian, state.aux),
         )
         model_finite = jnp.where(accept, finite, True)
-        spectrum = model_spectrum(grad, hessian, 1 + self.norm(y))
 
         # 2. Is y a minimum? Measured by the Newton step, in the coarser of the point's
-        # and f's precisions (`working_dtype`).
+        # and f's precisions (`working_dtype`). 3. The next step, inside the chart's
+        # trusted domain (pure methods take their step as it is: that is what makes
+        # them pure). From a dense H, or from products H·v only (`uses_operator`).
         dtype = working_dtype(y, f.dtype)
         rtol, atol = self._tolerances(dtype)
         tolerance = atol + rtol * self.norm(y)
-        newton_norm = self.norm(newton_step(spectrum))
-        converged = is_converged(
-            spectrum,
-            (newton_norm <= tolerance)
-            | self._at_rounding_floor(y, spectrum, newton_norm, state.newton_norm, dtype, tolerance),
-        )
-
-        # 3. The next step, inside the chart's trusted domain (pure methods take their
-        # step as it is: that is what makes them pure).
-        proposed, is_newton = self.propose(grad, hessian, spectrum, radius)
-        if not self.always_accept:
-            limit = step_limit(y, proposed)
-            proposed, is_newton = proposed * limit, is_newton & (limit >= 1)
-        proposed = jnp.where(model_finite, proposed, 0)
+        plan = self._operator_plan if self.uses_operator(grad.shape[0]) else self._dense_plan
+        plan = plan(fn, y, args, grad, hessian, radius, state, dtype, tolerance)
+        model_finite = model_finite & plan.finite
+        proposed = jnp.where(model_finite, plan.proposed, 0)
 
         # 4. Stop at a minimum; or, without that evidence, when nothing is left to try:
         # the radius has shrunk to rounding level, or a pure step is within tolerance at
         # a point that is not a minimum (a saddle).
         stalled = radius <= 10 * jnp.finfo(dtype).eps * (1 + self.norm(y))
         stuck = self.always_accept & (self.norm(proposed) <= tolerance)
-        result = optx.RESULTS.where(converged, optx.RESULTS.successful, NOT_A_MINIMUM)
+        result = optx.RESULTS.where(plan.converged, optx.RESULTS.successful, NOT_A_MINIMUM)
         result = optx.RESULTS.where(model_finite, result, optx.RESULTS.nonfinite)
         new_state = ChartSolverState(
             first_step=jnp.array(False),
@@ -256,11 +348,11 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             hessian=hessian,
             aux=aux,
             proposed=proposed,
-            proposed_is_newton=is_newton,
-            newton_norm=newton_norm,
-            predicted_decrease=model_decrease(grad, hessian, proposed),
+            proposed_is_newton=plan.is_newton,
+            newton_norm=plan.newton_norm,
+            predicted_decrease=plan.predicted_decrease,
             radius=radius,
-            terminate=converged | stalled | stuck | ~model_finite,
+            terminate=plan.converged | stalled | stuck | ~model_finite,
             result=result,
             num_accepted_steps=state.num_accepted_steps + accept.astype(int),
         )
@@ -273,7 +365,19 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         return state.terminate, optx.RESULTS.where(state.terminate, state.result, optx.RESULTS.successful)
 
     def postprocess(self, fn, y, aux, args, options, state: ChartSolverState, tags, result):
-        del fn, args, options, tags, result
+        del options, tags, result
+        if self.uses_operator(state.grad.shape[0]):
+            # No dense Hessian: the extreme eigenvalues are Lanczos estimates at y.
+            _, hvp = chart_hvp(fn, y, args)
+            smallest, largest, _ = lanczos_extremes(hvp, state.grad.shape[0], state.f.dtype)
+            stats = {
+                "value": state.f,
+                "grad_norm": scaled_norm(state.grad),
+                "min_eigenvalue": smallest,
+                "max_eigenvalue": largest,
+                "num_accepted_steps": state.num_accepted_steps,
+            }
+            return y, aux, stats
         eigenvalues, _ = symmetric_eigh(state.hessian)
         stats = {
             "value": state.f,
