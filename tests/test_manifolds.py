@@ -455,3 +455,14 @@ def test_product_tangent_order():
     np.testing.assert_allclose(moved["poses"][0].as_matrix(), first, atol=ATOL)
     np.testing.assert_allclose(moved["poses"][1].as_matrix(), second, atol=ATOL)
     np.testing.assert_allclose(mj.local(y, moved), tangent, atol=1e-12)
+
+
+def test_the_manifold_namespace_holds_the_flat_functions():
+    # mj.manifold collects the pytree functions; the flat names are the same objects.
+    for name in ("retract", "local", "tangent_dim"):
+        assert getattr(mj.manifold, name) is getattr(mj, name)
+    for name in ("zero_tangent", "tangent_grad", "apply_updates", "AbstractManifold"):
+        assert getattr(mj.manifold, name) is getattr(mj, name)
+    y = (mj.SO3.identity(), jnp.zeros(2))
+    tangent = jnp.array([0.1, -0.2, 0.3, 1.0, 2.0])
+    np.testing.assert_allclose(mj.manifold.local(y, mj.manifold.retract(y, tangent)), tangent, atol=1e-12)
