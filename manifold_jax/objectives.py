@@ -54,26 +54,26 @@ def _namespace(*arrays):
     return np if all(isinstance(x, np.ndarray) for x in arrays if x is not None) else jnp
 
 
-def _refuse(xp, token, bad, message: str):
+def _refuse(xp, token, bad, message: str, name: str = "wahba_data"):
     """A `ValueError` naming the first bad problem when `bad` (*batch,) is concrete,
     else (traced) an `eqx.error_if` on `token`. Returns `token`."""
     if xp is np or not isinstance(bad, jax.core.Tracer):
         bad = np.asarray(bad)
         if bad.any():
             where = np.unravel_index(np.flatnonzero(bad)[0], bad.shape) if bad.ndim else ()
-            raise ValueError(f"wahba_data: {message}" + (f" (problem {tuple(map(int, where))})" if where else ""))
+            raise ValueError(f"{name}: {message}" + (f" (problem {tuple(map(int, where))})" if where else ""))
         return token
-    return eqx.error_if(token, jnp.any(bad), f"wahba_data: {message}")
+    return eqx.error_if(token, jnp.any(bad), f"{name}: {message}")
 
 
-def _weights(xp, u, weights):
+def _weights(xp, u, weights, name: str = "wahba_data"):
     """The weights as an array of u's batch shape (*batch, n), checked as scipy checks
     them: none negative, at most one infinite per problem (`ValueError`, or under a
     trace an `eqx.error_if`). NaN passes through and makes the problem NaN."""
     w = xp.asarray(weights)
     w = xp.broadcast_to(w, u.shape[:-1]).astype(xp.result_type(w.dtype, u.dtype))
-    w = _refuse(xp, w, xp.any(w < 0, axis=-1), "weights must be non-negative")
-    w = _refuse(xp, w, xp.sum(xp.isposinf(w), axis=-1) > 1, "at most one weight per problem may be infinite")
+    w = _refuse(xp, w, xp.any(w < 0, axis=-1), "weights must be non-negative", name)
+    w = _refuse(xp, w, xp.sum(xp.isposinf(w), axis=-1) > 1, "at most one weight per problem may be infinite", name)
     return w
 
 
@@ -251,9 +251,72 @@ def wahba_uniqueness(
     return xp.where(finite_matrix, xp.maximum(ratio, 0), xp.nan)
 
 
+def wahba_svd(
+    u: Float[ArrayLike, "*batch n 3"],
+    v: Float[ArrayLike, "*batch n 3"],
+    weights: Float[ArrayLike, "*batch n"] | None = None,
+) -> Float[ArrayLike, "*batch 3 3"]:
+    """The minimiser of Σₖ wₖ |uₖ − R vₖ|² in closed form, as a rotation matrix:
+    R = U diag(1, 1, d) Vᵀ from the SVD B = Σ w u vᵀ = U S Vᵀ, d = det U det V
+    (Markley 1988; Kabsch's method with the determinant fixed so that R is a rotation).
+
+    The yardstick of the solver on Wahba's problem, and the answer to use when that is
+    the whole problem. NumPy inputs give NumPy outputs in their own precision; anything
+    else is computed with JAX, batched over the leading axes, under `jit`/`vmap`, and
+    differentiable where the singular values are distinct (where the minimiser is
+    unique and depends smoothly on the data: `wahba_uniqueness`).
+
+    **Arguments:**
+
+    - `u`, `v`: the pairs as rows, shape (*batch, n, 3); R maps the v's onto the u's.
+    - `weights`: finite and ≥ 0, shape (*batch, n) (broadcast); default 1. An infinite
+        weight is a constraint, which this closed form does not have: a `ValueError`
+        (under a trace, an `eqx.error_if`); `wahba_data` handles it.
+
+    **Returns:** the rotation matrices, shape (*batch, 3, 3); NaN for a problem with a
+    NaN or infinity in it. Where B does not fix a unique minimiser (s₂ + d s₃ = 0), one
+    of the minimisers.
+
+    ```python
+    >>> rotation = mj.objectives.wahba_svd(u, v)       # u, v of shape (n, 3)
+    >>> rotations = mj.objectives.wahba_svd(u, v, w)   # (batch, n, 3), (batch, n)
+    ```
+    """
+    xp = _namespace(u, v, weights)
+    u, v = xp.asarray(u), xp.asarray(v)
+    if u.ndim < 2 or u.shape[-1] != 3 or v.shape[-2:] != u.shape[-2:]:
+        raise ValueError(f"wahba_svd: u and v must both have shape (*batch, n, 3); got {u.shape} and {v.shape}")
+    if weights is not None:
+        w = _weights(xp, u, weights, "wahba_svd")
+        message = "weights must be finite (an infinite one is a constraint: wahba_data and a solve)"
+        w = _refuse(xp, w, xp.any(xp.isinf(w), axis=-1), message, "wahba_svd")
+        u = w[..., None] * u
+    matrix = xp.swapaxes(u, -1, -2) @ v
+    # LAPACK's SVD may not finish on a matrix with NaN or inf: such a problem is NaN.
+    finite = xp.all(xp.isfinite(matrix), axis=(-1, -2))[..., None, None]
+    left, _, right = xp.linalg.svd(xp.where(finite, matrix, 0))
+    d = xp.sign(xp.linalg.det(left) * xp.linalg.det(right))
+    signs = xp.stack([xp.ones_like(d), xp.ones_like(d), d], axis=-1)
+    return xp.where(finite, (left * signs[..., None, :]) @ right, xp.nan)
+
+
 def wahba_cost(rotation: SO3, data: WahbaData) -> Float[Scalar, "*batch"]:
     """Σ w|u − R v|² from `wahba_data`: the offset plus three squared residuals,
     O(1) in the number of points. Batched rotations and data broadcast to a batch of
     costs."""
     residual = data.u - jnp.swapaxes(rotation.as_matrix() @ jnp.swapaxes(data.v, -1, -2), -1, -2)
     return data.offset + jnp.sum(residual**2, axis=(-1, -2))
+
+
+# -- coupled problems: rotation averaging and pose graphs (manifold_jax/_coupled.py) ---------
+
+from ._coupled import (  # noqa: E402
+    PoseGraph as PoseGraph,
+    RotationGraph as RotationGraph,
+    chordal_initialisation as chordal_initialisation,
+    pose_graph_cost as pose_graph_cost,
+    pose_graph_initialisation as pose_graph_initialisation,
+    pose_graph_residuals as pose_graph_residuals,
+    rotation_averaging_cost as rotation_averaging_cost,
+    rotation_averaging_residuals as rotation_averaging_residuals,
+)

@@ -6,17 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
-from wahba import wahba_cost, wahba_problems
+from wahba import wahba_closed_form, wahba_cost, wahba_problems
 
 import manifold_jax as mj
-
-
-def _svd_solution(u, v, w):
-    """The Wahba minimiser in closed form, differentiable by JAX (distinct singular values)."""
-    b = jnp.einsum("k,ki,kj->ij", w, u, v)
-    left, _, right = jnp.linalg.svd(b)
-    d = jnp.linalg.det(left @ right)
-    return left @ jnp.diag(jnp.array([1.0, 1.0, d])) @ right
 
 
 def _fitted_matrix(u, v, w, solver=None, adjoint=None):
@@ -35,7 +27,7 @@ def test_solution_derivative_matches_closed_form(problem, mode):
     u, v, w = problem
     jac = getattr(jax, mode)
     ours = jac(_fitted_matrix, argnums=(0, 1, 2))(u, v, w)
-    expected = jax.jacfwd(_svd_solution, argnums=(0, 1, 2))(u, v, w)
+    expected = jax.jacfwd(wahba_closed_form, argnums=(0, 1, 2))(u, v, w)
     for a, b in zip(ours, expected):
         np.testing.assert_allclose(a, b, atol=1e-9)
 
@@ -53,7 +45,7 @@ def test_solution_derivative_matches_finite_differences(problem):
 def test_derivative_through_a_vmapped_solve():
     u, v, w = (jnp.asarray(x) for x in wahba_problems(6, n_points=8, noise=0.05, seed=13))
     loss = lambda u: jnp.sum(jax.vmap(_fitted_matrix)(u, v, w) ** 3)
-    oracle = lambda u: jnp.sum(jax.vmap(_svd_solution)(u, v, w) ** 3)
+    oracle = lambda u: jnp.sum(jax.vmap(wahba_closed_form)(u, v, w) ** 3)
     np.testing.assert_allclose(jax.grad(loss)(u), jax.grad(oracle)(u), atol=1e-9)
     np.testing.assert_allclose(jax.jacfwd(loss)(u), jax.grad(oracle)(u), atol=1e-9)
 
@@ -65,7 +57,7 @@ def test_least_squares_derivative(problem):
         residual = lambda r, d: jnp.sqrt(d[2])[:, None] * (d[0] - r.apply(d[1]))
         return mj.least_squares(residual, mj.SO3.identity(dtype=u.dtype), (u, v, w)).value.as_matrix()
 
-    np.testing.assert_allclose(jax.jacrev(fitted)(u), jax.jacfwd(_svd_solution)(u, v, w), atol=1e-9)
+    np.testing.assert_allclose(jax.jacrev(fitted)(u), jax.jacfwd(wahba_closed_form)(u, v, w), atol=1e-9)
 
 
 def test_derivative_with_respect_to_closed_over_data(problem):
@@ -75,7 +67,7 @@ def test_derivative_with_respect_to_closed_over_data(problem):
         cost = lambda r, _: wahba_cost(r, (scale * u, v, w))  # u enters by closure, not args
         return mj.minimise(cost, mj.SO3.identity(dtype=u.dtype)).value.as_matrix()
 
-    expected = jax.jacfwd(lambda s: _svd_solution(s * u + 0 * u, v, w))(1.0)
+    expected = jax.jacfwd(lambda s: wahba_closed_form(s * u + 0 * u, v, w))(1.0)
     np.testing.assert_allclose(jax.jacfwd(fitted)(1.0), expected, atol=1e-9)
 
 
@@ -84,7 +76,7 @@ def test_differentiating_through_the_iterations_agrees(problem):
     but independent of the implicit function theorem, so it checks it."""
     u, v, w = problem
     unrolled = jax.jacrev(lambda u: _fitted_matrix(u, v, w, adjoint=optx.RecursiveCheckpointAdjoint()))(u)
-    np.testing.assert_allclose(unrolled, jax.jacfwd(_svd_solution)(u, v, w), atol=1e-8)
+    np.testing.assert_allclose(unrolled, jax.jacfwd(wahba_closed_form)(u, v, w), atol=1e-8)
 
 
 def test_optimistix_ambient_adjoint_would_be_wrong(problem):
@@ -99,6 +91,6 @@ def test_optimistix_ambient_adjoint_would_be_wrong(problem):
         return sol.value.as_matrix()
 
     ambient = jax.jacfwd(fitted_ambient)(u)
-    expected = jax.jacfwd(_svd_solution)(u, v, w)
+    expected = jax.jacfwd(wahba_closed_form)(u, v, w)
     relative_error = np.linalg.norm(ambient - expected) / np.linalg.norm(expected)
     assert not relative_error < 1e-3  # wrong (or NaN), where ours agrees to 1e-9 above

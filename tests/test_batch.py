@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+from scipy.spatial.transform import Rotation
+from wahba import wahba_closed_form
 
 import manifold_jax as mj
 from manifold_jax.objectives import wahba_cost, wahba_data
@@ -35,19 +37,14 @@ ACROSS_SHAPES = 1e-9
 
 def _problems(batch, seed=0, points=5):
     rng = np.random.default_rng(seed)
-    q, r = np.linalg.qr(rng.standard_normal((batch, 3, 3)))
-    rotation = q * np.sign(np.diagonal(r, axis1=-2, axis2=-1))[:, None, :]
-    rotation = rotation * np.sign(np.linalg.det(rotation))[:, None, None]
+    rotation = Rotation.random(batch, random_state=seed).as_matrix()
     v = rng.standard_normal((batch, points, 3))
     u = np.einsum("nij,nkj->nki", rotation, v) + 0.01 * rng.standard_normal(v.shape)
     return u, v
 
 
 def _svd_solution(u, v):
-    left, _, right = np.linalg.svd(np.einsum("nki,nkj->nij", u, v))
-    sign = np.ones((len(u), 3))
-    sign[:, 2] = np.linalg.det(left @ right)
-    return (left * sign[:, None, :]) @ right
+    return wahba_closed_form(u, v, np.ones(u.shape[:-1]))
 
 
 def _angle(a, b):

@@ -246,12 +246,6 @@ def test_a_nan_start_returns_the_best_of_the_others(wahba):
 # -- derivatives ---------------------------------------------------------------------
 
 
-def _svd_solution(u, v, w):
-    b = jnp.einsum("k,ki,kj->ij", w, u, v)
-    left, _, right = jnp.linalg.svd(b)
-    return left @ jnp.diag(jnp.array([1.0, 1.0, jnp.linalg.det(left @ right)])) @ right
-
-
 def test_derivative_through_multistart_matches_the_closed_form(wahba):
     """d(solution)/d(u) through multistart (chunks of 3 of 8 starts, reverse mode) against
     central finite differences of the SVD solution, which is independent of the solver."""
@@ -265,7 +259,7 @@ def test_derivative_through_multistart_matches_the_closed_form(wahba):
 
     grad = np.asarray(jax.jit(jax.grad(through_multistart))(u))
     h = 1e-6
-    closed = lambda u: float(jnp.sum(weights * _svd_solution(u, v, w)))  # noqa: E731
+    closed = lambda u: float(jnp.sum(weights * wahba_closed_form(u, v, w)))  # noqa: E731
     fd = np.zeros(u.shape)
     for index in np.ndindex(*u.shape):
         step = jnp.zeros(u.shape).at[index].set(h)

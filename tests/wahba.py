@@ -1,5 +1,6 @@
 """Wahba problems and their closed-form solution (the SVD oracle), shared by tests."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -22,12 +23,17 @@ def wahba_problems(n_problems: int, n_points: int = 20, noise: float = 0.01, see
     return u, v, w
 
 
-def wahba_closed_form(u, v, w) -> np.ndarray:
-    """argmin_R Σ w|u − R v|²: R = U diag(1, 1, det UVᵀ) Vᵀ with B = Σ w u vᵀ = U S Vᵀ."""
-    b = np.einsum("...k,...ki,...kj->...ij", w, u, v)
-    left, _, right = np.linalg.svd(b)
-    signs = np.ones(b.shape[:-1])
-    signs[..., 2] = np.linalg.det(left @ right)
+def wahba_closed_form(u, v, w):
+    """argmin_R Σ w|u − R v|²: R = U diag(1, 1, det UVᵀ) Vᵀ with B = Σ w u vᵀ = U S Vᵀ.
+
+    The tests' oracle, written here independently of the library. NumPy for NumPy
+    inputs; with a JAX array among them, the same in JAX, differentiable (distinct
+    singular values) for the tests of derivatives through a solve."""
+    xp = jnp if any(isinstance(x, jax.Array) for x in (u, v, w)) else np
+    b = xp.einsum("...k,...ki,...kj->...ij", w, u, v)
+    left, _, right = xp.linalg.svd(b)
+    d = xp.linalg.det(left @ right)
+    signs = xp.stack([xp.ones_like(d), xp.ones_like(d), d], axis=-1)
     return left @ (signs[..., :, None] * right)
 
 
