@@ -192,18 +192,10 @@ def peak_rss_mb() -> float:
 
 
 def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
-    """Uniform (Haar) rotation matrices, from normalised Gaussian quaternions (wxyz)."""
-    q = rng.standard_normal((n, 4))
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
+    """Uniform (Haar) rotation matrices, float64: the library's `mj.SO3.random`, keyed
+    from `rng` so that a benchmark's problems follow from its --seed."""
+    key = jax.random.PRNGKey(int(rng.integers(2**31)))
+    return np.asarray(mj.SO3.random(key, (n,), dtype=jnp.float64).as_matrix())
 
 
 def wahba_problems(rng: np.random.Generator, num: int, pairs: int = 20, noise: float = 0.01) -> dict:
@@ -227,20 +219,16 @@ def wahba_problems(rng: np.random.Generator, num: int, pairs: int = 20, noise: f
 
 
 def closed_form_numpy(B: np.ndarray) -> np.ndarray:
-    """argmax_R tr(Rᵀ B) over SO(3) (Kabsch/Markley's SVD method), in float64: the
-    oracle against which every iterative solution is checked."""
-    U, _, Vt = np.linalg.svd(B)
-    d = np.sign(np.linalg.det(U @ Vt))
-    U = U.copy()
-    U[..., :, 2] *= d[..., None]
-    return U @ Vt
+    """argmax_R tr(Rᵀ B) over SO(3) in float64, the oracle against which every
+    iterative solution is checked: the library's closed form `wahba_svd` of the pairs
+    (B eₖ, eₖ), whose Σ u vᵀ is B."""
+    B = np.asarray(B, np.float64)
+    return mj.objectives.wahba_svd(np.swapaxes(B, -1, -2), np.broadcast_to(np.eye(3), B.shape))
 
 
 def closed_form_jax(B: jax.Array) -> jax.Array:
-    """The same closed form in JAX, for one problem (vmapped by the caller)."""
-    U, _, Vt = jnp.linalg.svd(B)
-    d = jnp.sign(jnp.linalg.det(U @ Vt))
-    return (U * jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d])) @ Vt
+    """The same closed form in JAX (batched; vmapped by some callers)."""
+    return mj.objectives.wahba_svd(jnp.swapaxes(B, -1, -2), jnp.broadcast_to(jnp.eye(3, dtype=B.dtype), B.shape))
 
 
 def umeyama(p, q, *, scale: bool = False, closed_form: Callable = closed_form_numpy, xp=np):
@@ -395,6 +383,29 @@ def gradient_descent(
             lambda c: ~c[0].done & (c[0].step < max_steps), lambda c: body(0, c), (state, history)
         )
     return state.y, state.step, history
+
+
+# -- solver variants ------------------------------------------------------------------
+# A variant is a solver of its own (a small subclass) or a field value (`mj.Newton(pure=True)`),
+# never an edit of the library: what cannot be said that way is not measured.
+
+
+class ExactChartNewton(mj.Newton):
+    """`mj.Newton` with the chart derivatives taken through the exact exponential
+    (`mj.retract`) instead of the library's second-order one (`_chart.pullback`), in
+    the library's single forward-over-reverse pass: same g and H at ω = 0 (the paper's
+    remark after eq. 9), so same steps; chart_order.py and compile.py measure the cost."""
+
+    def model(self, fn, y, args):
+        chart = lambda omega: fn(mj.retract(y, omega), args)
+
+        def gradient(omega):
+            (value, aux), grad = jax.value_and_grad(chart, has_aux=True)(omega)
+            return grad, (value, grad, aux)
+
+        zero = jnp.zeros((mj.tangent_dim(y),), jnp.result_type(*jax.tree.leaves(y)))
+        hessian, (value, grad, aux) = jax.jacfwd(gradient, has_aux=True)(zero)
+        return value, grad, 0.5 * (hessian + hessian.T), aux
 
 
 # -- output ---------------------------------------------------------------------------

@@ -5,14 +5,13 @@
 
 Same answers expected (g and H at ω = 0 agree, the paper's remark after eq. 9);
 measured: time per fit, compile time (caches cleared), steps, global minima, and the
-largest difference between the two solutions. Writes
+largest difference between the two solutions. The exact chart is a solver of its own,
+`_common.ExactChartNewton` (a subclass of `mj.Newton` with its own `model`). Writes
 benchmarks/results/chart_order[_quick].json.
 """
 
-import contextlib
-
-import _variants as variants
 from _common import (
+    ExactChartNewton,
     angle_tolerance,
     best_times,
     closed_form_numpy,
@@ -29,7 +28,16 @@ from _common import (
     wahba_problems,
     write_json,
 )
-from variants import build
+
+
+def vmapped_solve(solver, dtype):
+    """jax.vmap of the solve from the identity: (wxyz, num_steps) per problem."""
+
+    def solve(args):
+        sol = mj.minimise(wahba_b_form, mj.SO3.identity(dtype=dtype), args, solver=solver, throw=False)
+        return sol.value.wxyz, sol.stats["num_steps"]
+
+    return jax.vmap(solve)
 
 
 def main():
@@ -38,24 +46,16 @@ def main():
     info = setup("chart_order", N=n)
     problems = wahba_problems(np.random.default_rng(options.seed), n)
     oracle = closed_form_numpy(problems["B"])
-    charts = {"second order (library)": contextlib.nullcontext, "exact exponential": variants.exact_chart}
+    charts = {"second order (library)": mj.Newton(), "exact exponential": ExactChartNewton()}
     rows = []
     for dtype in (jnp.float64, jnp.float32):
         args = (jnp.asarray(problems["B"], dtype), jnp.asarray(problems["c"], dtype))
         calls, results = {}, {}
-        for name, context in charts.items():
-            compiled, _ = build(context, wahba_b_form, dtype, {}, args)
+        for name, solver in charts.items():
+            compiled = jax.jit(vmapped_solve(solver, dtype))
             calls[name] = (compiled, (args,))
-            results[name] = [np.asarray(x) for x in compiled(args)]
-
-            def make(context=context):
-                def solve(a):
-                    with context():
-                        return mj.minimise(wahba_b_form, mj.SO3.identity(dtype=dtype), a, throw=False).value.wxyz
-
-                return jax.vmap(solve)
-
-            results[name].append(compile_times(make, args))
+            rotations, steps = (np.asarray(x) for x in compiled(args))
+            results[name] = (rotations, steps, compile_times(lambda solver=solver: vmapped_solve(solver, dtype), args))
         times = best_times(calls, repeats=options.repeats or 7)
         reference = results["second order (library)"][0]
         for name, (rotations, steps, compiled_times) in results.items():

@@ -5,19 +5,22 @@
 For `jax.jit(jax.vmap(minimise))` on N Wahba problems (N small: the run itself is
 negligible next to compilation), every JAX cache cleared before each measurement:
 trace + lower, XLA compile, and a fresh first call; best of a few repeats. Variants
-change one thing each: the eigendecomposition in the trust-region step (the
-library's, LAPACK's, Eberly's closed form), the chart (second-order vs exact
-exponential), the pure step, the secular-equation iterations, the objective's form,
-the dtype, vmap or a single problem, and the manifold (tangent dimension 2, 3, 4, 6).
-Also the cold first call in a new Python process. Writes
-benchmarks/results/compile[_quick].{json,png}.
+change one thing each, as a solver of its own or a field value: the chart
+(second-order vs exact exponential, `_common.ExactChartNewton`), the pure step
+(`mj.Newton(pure=True)`), the objective's form, the dtype, vmap or a single problem,
+and the manifold (tangent dimension 2, 3, 4, 6). Also the cold first call in a new
+Python process. Writes benchmarks/results/compile[_quick].{json,png}.
+
+Not measured, because neither is a solver field (saying them would mean editing the
+core): LAPACK's `syevd` in place of the closed-form eigendecomposition in the step
+(`eigh.py` compares the eigensolvers alone), and fewer Newton iterations on the
+secular equation of the trust-region step (a module constant).
 """
 
-import contextlib
 import re
 
-import _variants as variants
 from _common import (
+    ExactChartNewton,
     compile_times,
     figure,
     jax,
@@ -93,78 +96,45 @@ def main():
         return (jnp.asarray(problems["u"], dtype), jnp.asarray(problems["v"], dtype))
 
     f64, f32 = jnp.float64, jnp.float32
-    nothing = contextlib.nullcontext
     cases = [
-        # (name, context, function of one problem, data, vmapped)
-        ("default (f64, B-form, vmap)", nothing, default_solve(wahba_b_form, f64), data(f64), True),
-        ("float32", nothing, default_solve(wahba_b_form, f32), data(f32), True),
-        (
-            "no vmap (one problem)",
-            nothing,
-            default_solve(wahba_b_form, f64),
-            jax.tree.map(lambda x: x[0], data(f64)),
-            False,
-        ),
-        ("LAPACK eigh in the step", variants.lapack_eigh, default_solve(wahba_b_form, f64), data(f64), True),
-        ("Eberly closed-form eigh", variants.eberly_eigh, default_solve(wahba_b_form, f64), data(f64), True),
-        ("exact-exp chart", variants.exact_chart, default_solve(wahba_b_form, f64), data(f64), True),
-        ("pure Newton step", nothing, default_solve(wahba_b_form, f64, mj.Newton(pure=True)), data(f64), True),
-        (
-            "4 secular iterations (of 8)",
-            lambda: variants.secular_iterations(4),
-            default_solve(wahba_b_form, f64),
-            data(f64),
-            True,
-        ),
-        (
-            "2 secular iterations (of 8)",
-            lambda: variants.secular_iterations(2),
-            default_solve(wahba_b_form, f64),
-            data(f64),
-            True,
-        ),
-        ("direct Σ|u − Rv|² objective", nothing, default_solve(wahba_direct, f64), data(f64, "uv"), True),
+        # (name, function of one problem, data, vmapped)
+        ("default (f64, B-form, vmap)", default_solve(wahba_b_form, f64), data(f64), True),
+        ("float32", default_solve(wahba_b_form, f32), data(f32), True),
+        ("no vmap (one problem)", default_solve(wahba_b_form, f64), jax.tree.map(lambda x: x[0], data(f64)), False),
+        ("exact-exp chart", default_solve(wahba_b_form, f64, ExactChartNewton()), data(f64), True),
+        ("pure Newton step", default_solve(wahba_b_form, f64, mj.Newton(pure=True)), data(f64), True),
+        ("direct Σ|u − Rv|² objective", default_solve(wahba_direct, f64), data(f64, "uv"), True),
         (
             "S2 (tangent dim 2)",
-            nothing,
             manifold_solve(lambda d: mj.S2.from_vector(jnp.array([0.0, 0.0, 1.0], d)), direction_cost),
             data(f64, "uv"),
             True,
         ),
         (
             "Line3 (tangent dim 4)",
-            nothing,
             manifold_solve(
                 lambda d: mj.Line3.from_point_direction(jnp.zeros(3, d), jnp.array([0.0, 0.0, 1.0], d)), line_cost
             ),
             data(f64, "uv"),
             True,
         ),
-        (
-            "SE3 (tangent dim 6)",
-            nothing,
-            manifold_solve(lambda d: mj.SE3.identity(dtype=d), pose_cost),
-            data(f64, "uv"),
-            True,
-        ),
+        ("SE3 (tangent dim 6)", manifold_solve(lambda d: mj.SE3.identity(dtype=d), pose_cost), data(f64, "uv"), True),
     ]
     if options.quick:
-        cases = cases[:7]
+        cases = cases[:5]
     # One discarded measurement first: the first trace in a process also pays one-off
     # costs (lazy imports, JAX's own first-use set-up) that clear_caches does not undo.
-    compile_times(lambda: jax.vmap(cases[0][2]), cases[0][3])
+    compile_times(lambda: jax.vmap(cases[0][1]), cases[0][2])
     rows = []
-    for name, context, solve, args, vmapped in cases:
+    for name, solve, args, vmapped in cases:
         make = (lambda solve=solve: jax.vmap(solve)) if vmapped else (lambda solve=solve: solve)
         best = None
         for _ in range(repeats):
-            with context():
-                measured = compile_times(make, args)
+            measured = compile_times(make, args)
             if best is None or measured["first_call_s"] < best["first_call_s"]:
                 best = measured
         jax.clear_caches()
-        with context():
-            sizes = hlo_size(make(), args)
+        sizes = hlo_size(make(), args)
         rows.append({"case": name, **best, **sizes})
         print(f"  {name}: {best}", flush=True)
 

@@ -2,16 +2,19 @@
 
     python benchmarks/eigh.py [--quick]
 
-The trust-region step needs one per solver step. Compared: LAPACK `syevd` (`jnp.linalg.eigh`, one call per matrix on CPU), the
-library's closed form (`manifold_jax._eigh.symmetric_eigh`), the scalar-form closed
-form of `_variants.closed_form_eigh3` (Eberly 2014, written entry by entry), and
-cyclic Jacobi (`_variants.jacobi_eigh`). Accuracy on random matrices plus hard ones:
-multiples of I, double and near-double eigenvalues (gaps 1e-16…1e-4), zero,
-rank-1, and scales 1e±30; errors in units of the dtype's eps, relative to max|A|.
-Writes benchmarks/results/eigh[_quick].{json,png}.
+The trust-region step needs one per solver step. Compared: LAPACK `syevd`
+(`jnp.linalg.eigh`, one call per matrix on CPU), the library's closed form
+(`manifold_jax._eigh.symmetric_eigh`: Eberly 2014, written entry by entry), and cyclic
+Jacobi with a fixed number of sweeps (`jacobi_eigh` below, also entry by entry).
+Accuracy on random matrices plus hard ones: multiples of I, double and near-double
+eigenvalues (gaps 1e-16…1e-4), zero, rank-1, and scales 1e±30; errors in units of the
+dtype's eps, relative to max|A|. Writes benchmarks/results/eigh[_quick].{json,png}.
+
+Measured here in isolation only: the solvers' step with another eigensolver would need
+the core edited (the step diagonalises the model itself, not through a field), so it
+is not measured.
 """
 
-import _variants as variants
 from _common import (
     best_times,
     figure,
@@ -25,11 +28,59 @@ from _common import (
     setup,
     write_json,
 )
+from jaxtyping import Array, Float
 
-try:
-    from manifold_jax._eigh import symmetric_eigh as library_eigh
-except ImportError:  # an older core without it
-    library_eigh = None
+from manifold_jax._eigh import symmetric_eigh as library_eigh
+
+
+def _sweeps_for(dtype) -> int:
+    # Cyclic Jacobi converges quadratically once the off-diagonal is below the
+    # eigenvalue gaps. Measured on 10⁴ random symmetric 3×3 matrices: 3 sweeps left
+    # 7e-6 relative error, 4 reached rounding in float64; in float32 3 reach ~60 eps
+    # (this script prints the check on hard matrices too).
+    return 4 if jnp.finfo(dtype).bits >= 64 else 3
+
+
+def jacobi_eigh(
+    matrix: Float[Array, "n n"], sweeps: int | None = None, sort: bool = True
+) -> tuple[Float[Array, " n"], Float[Array, "n n"]]:
+    """The eigendecomposition of a small symmetric matrix by `sweeps` cyclic Jacobi
+    sweeps, eigenvalues ascending as `jnp.linalg.eigh` returns them.
+
+    Every operation acts on one matrix entry at a time, so a vmapped call is a flat,
+    branch-free sequence of elementwise operations over the batch.
+    """
+    n = matrix.shape[-1]
+    sweeps = _sweeps_for(matrix.dtype) if sweeps is None else sweeps
+    a = [[matrix[i, j] for j in range(n)] for i in range(n)]
+    one, zero = jnp.ones_like(matrix[0, 0]), jnp.zeros_like(matrix[0, 0])
+    v = [[one if i == j else zero for j in range(n)] for i in range(n)]
+    for _ in range(sweeps):
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                # The rotation that zeroes a[p][q] (Golub & Van Loan, Algorithm 8.5.1),
+                # with the smaller of the two angles for stability.
+                off = a[p][q]
+                nonzero = off != 0
+                theta = (a[q][q] - a[p][p]) / (2 * jnp.where(nonzero, off, 1))
+                t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta) + jnp.sqrt(theta * theta + 1))
+                t = jnp.where(nonzero, t, 0).astype(matrix.dtype)
+                c = jax.lax.rsqrt(t * t + 1)
+                s = t * c
+                for k in range(n):
+                    a[k][p], a[k][q] = c * a[k][p] - s * a[k][q], s * a[k][p] + c * a[k][q]
+                for k in range(n):
+                    a[p][k], a[q][k] = c * a[p][k] - s * a[q][k], s * a[p][k] + c * a[q][k]
+                for k in range(n):
+                    v[k][p], v[k][q] = c * v[k][p] - s * v[k][q], s * v[k][p] + c * v[k][q]
+    eigenvalues = jnp.stack([a[i][i] for i in range(n)])
+    eigenvectors = jnp.stack([jnp.stack(row) for row in v])
+    # Sorted by a gather: a compare-exchange network of `jnp.where`s was measured 6×
+    # slower (XLA recomputes the chained selects in every consumer fusion).
+    if sort:
+        order = jnp.argsort(eigenvalues)
+        eigenvalues, eigenvectors = eigenvalues[order], eigenvectors[:, order]
+    return eigenvalues, eigenvectors
 
 
 def hard_matrices(rng, count: int) -> np.ndarray:
@@ -75,11 +126,11 @@ def main():
     a = rng.standard_normal((n, 3, 3))
     a = a + np.swapaxes(a, 1, 2)
     hard = hard_matrices(rng, 200 if options.quick else 2000)
-    methods = {"LAPACK syevd (jnp.linalg.eigh)": jnp.linalg.eigh}
-    if library_eigh is not None:
-        methods["manifold_jax._eigh (closed form)"] = library_eigh
-    methods["Eberly, scalar form (_variants)"] = variants.closed_form_eigh3
-    methods["cyclic Jacobi (_variants)"] = variants.jacobi_eigh
+    methods = {
+        "LAPACK syevd (jnp.linalg.eigh)": jnp.linalg.eigh,
+        "manifold_jax._eigh (closed form)": library_eigh,
+        "cyclic Jacobi": jacobi_eigh,
+    }
     rows = []
     for dtype in (jnp.float64, jnp.float32):
         matrices = jnp.asarray(a, dtype)

@@ -35,7 +35,7 @@ import numpy as np
 
 from ._batch import batch_minimise
 from ._so3 import SO3
-from .objectives import WahbaData, wahba_cost, wahba_data, wahba_uniqueness
+from .objectives import WahbaData, wahba_cost, wahba_data, wahba_svd, wahba_uniqueness
 
 _PROGRAM = "manifold-jax"
 _KNOWN_ARRAYS = ("u", "v", "weights")
@@ -472,23 +472,6 @@ def _fit_rotations(options) -> int:
 # -- demo -----------------------------------------------------------------------------------
 
 
-def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
-    """Uniform (Haar) random rotation matrices: the QR of a Gaussian matrix with the
-    signs of R's diagonal moved into Q is Haar on O(3) (Mezzadri 2007), and −Q maps
-    the reflections onto SO(3) measure-preservingly, as −I has determinant −1."""
-    q, r = np.linalg.qr(rng.standard_normal((n, 3, 3)))
-    q = q * np.sign(np.diagonal(r, axis1=-2, axis2=-1))[:, None, :]
-    return q * np.sign(np.linalg.det(q))[:, None, None]
-
-
-def _svd_solution(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """The closed form: R = U diag(1, 1, det UVᵀ) Vᵀ from the SVD of B = Σ u vᵀ."""
-    left, _, right = np.linalg.svd(np.einsum("nki,nkj->nij", u, v))
-    sign = np.ones((len(u), 3))
-    sign[:, 2] = np.linalg.det(left @ right)
-    return (left * sign[:, None, :]) @ right
-
-
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     # |A − B|_F = 2√2 sin(θ/2) for rotations: accurate for small θ, unlike arccos.
     return 2 * np.arcsin(np.minimum(1.0, np.linalg.norm(a - b, axis=(-1, -2)) / (2 * np.sqrt(2))))
@@ -498,12 +481,14 @@ def _demo(options) -> int:
     if options.n < 1 or options.points < 2:
         raise _InputError("demo needs --n ≥ 1 and --points ≥ 2 (one vector pair does not fix a rotation)")
     rng = np.random.default_rng(options.seed)
-    rotation = _random_rotations(rng, options.n)
+    # Uniform (Haar) true rotations, keyed from the seed.
+    key = jax.random.PRNGKey(int(rng.integers(2**31)))
+    rotation = np.asarray(SO3.random(key, (options.n,)).as_matrix(), np.float64)
     v = rng.standard_normal((options.n, options.points, 3))
     u = np.einsum("nij,nkj->nki", rotation, v) + options.noise * rng.standard_normal(v.shape)
 
     start = time.perf_counter()
-    oracle = _svd_solution(u, v)
+    oracle = wahba_svd(u, v)
     svd_seconds = time.perf_counter() - start
     start = time.perf_counter()
     data = wahba_data(u, v)
