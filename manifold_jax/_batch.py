@@ -31,7 +31,7 @@ Why each layer is what it is:
 
 import functools as ft
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import equinox as eqx
 import jax
@@ -50,7 +50,7 @@ from ._newton import Newton
 try:  # jax ≥ 0.6 has `jax.shard_map` with `check_vma`; older releases only the experimental one.
     from jax import shard_map as _shard_map
 
-    _NO_REPLICATION_CHECK = {"check_vma": False}
+    _NO_REPLICATION_CHECK: dict[str, Any] = {"check_vma": False}
 except ImportError:  # pragma: no cover - depends on the installed jax
     from jax.experimental.shard_map import shard_map as _shard_map
 
@@ -118,7 +118,7 @@ def _batch_size(dynamic: PyTree) -> int:
             f"got shapes {', '.join(shapes)}."
         )
     (size,) = sizes
-    return size
+    return cast(int, size)  # not None: refused above
 
 
 def _layout(batch_size: int, num_devices: int, chunk_size: int | None) -> tuple[int, int]:
@@ -239,7 +239,7 @@ def batch_minimise(
     has_aux: bool = False,
     options: dict[str, Any] | None = None,
     chunk_size: int | None = None,
-    devices: Sequence[jax.Device] | None = None,
+    devices: Sequence[jax.Device] | None = None,  # pyright: ignore[reportInvalidTypeForm]  # a class, which jax exports by assignment
     fixed_steps: bool = False,
     compress: bool | None = None,
 ) -> optx.Solution:

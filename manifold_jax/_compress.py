@@ -376,7 +376,8 @@ def _eval(jaxpr, consts, invals, m: int, counter: _Counter):
                     raise NotPolynomial("conversion of an x-dependent value to a non-float type")
                 outs = _apply_linear(eqn, values, positions(len(values)), m, counter)
             elif name in _BILINEAR:
-                outs = [_apply_bilinear(eqn, *values, m, counter)]
+                a, b = values  # mul and dot_general have two operands
+                outs = [_apply_bilinear(eqn, a, b, m, counter)]
             elif name == "integer_pow" and eqn.params["y"] >= 0:
                 outs = [_power(eqn, values[0], eqn.params["y"], m, counter)]
             elif name == "square":

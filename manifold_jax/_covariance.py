@@ -72,7 +72,7 @@ def covariance(
     n = hessian.shape[-1]
     eigenvalues, eigenvectors = jnp.linalg.eigh(hessian)
     if rtol is None:
-        rtol = 10 * n * jnp.finfo(hessian.dtype).eps
+        rtol = 10 * n * float(jnp.finfo(hessian.dtype).eps)
     cutoff = rtol * jnp.max(jnp.abs(eigenvalues), axis=-1, keepdims=True)
     keep = jnp.abs(eigenvalues) > cutoff
     inverse = jnp.where(keep, 1 / jnp.where(keep, eigenvalues, 1), 0)

@@ -1,6 +1,6 @@
 """Infinite lines in R³, the 4-dof manifold of eq. 12, built on the S² chart."""
 
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -15,9 +15,10 @@ from ._sphere import S2, chart_rotation, relative, rotation_towards
 
 
 def _rotate_in_plane(
-    twist: Float[Array, "*batch 4"], a: Float[Array, "*batch"], b: Float[Array, "*batch"]
+    twist: Float[Array, "*#batch 4"], a: Float[Array, "*#batch"], b: Float[Array, "*#batch"]
 ) -> tuple[Float[Array, "*batch"], Float[Array, "*batch"]]:
-    """(a, b) turned by the rotation about ẑ `twist` = (cos φ/2, 0, 0, sin φ/2)."""
+    """(a, b) turned by the rotation about ẑ `twist` = (cos φ/2, 0, 0, sin φ/2); the batch
+    axes broadcast."""
     c, s = twist[..., 0], twist[..., 3]
     cos, sin = c**2 - s**2, 2 * c * s
     return a * cos - b * sin, a * sin + b * cos
@@ -57,7 +58,8 @@ class Line3(AbstractManifold):
     tangent_dim: ClassVar[int] = 4
 
     def __check_init__(self):
-        shapes = [getattr(x, "shape", None) for x in (self.rotation.wxyz, self.a, self.b)]
+        # Any: the fields hold arrays, or other leaves inside jax's and equinox's tree transformations.
+        shapes: list[Any] = [getattr(x, "shape", None) for x in (self.rotation.wxyz, self.a, self.b)]
         if None not in shapes and not (shapes[0][:-1] == shapes[1] == shapes[2]):
             raise ValueError(
                 f"Line3: the rotation has batch shape {shapes[0][:-1]} and a, b have shapes "
@@ -128,7 +130,7 @@ class Line3(AbstractManifold):
         """d = R(a x̂ + b ŷ), the point of the line closest to the origin."""
         return self.rotation.apply(jnp.stack([self.a, self.b, jnp.zeros_like(self.a)], axis=-1))
 
-    def displacement(self, points: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
+    def displacement(self, points: Float[ArrayLike, "*#batch 3"]) -> Float[Array, "*batch 3"]:
         """The vector from the line to each point, perpendicular to the line: the
         residual of an orthogonal line fit. `points` broadcasts against the line's
         batch shape, e.g. shape (N, 3) for one line."""
@@ -136,7 +138,7 @@ class Line3(AbstractManifold):
         offset = jnp.asarray(points) - self.point
         return offset - jnp.sum(offset * v, axis=-1, keepdims=True) * v
 
-    def distance(self, points: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch"]:
+    def distance(self, points: Float[ArrayLike, "*#batch 3"]) -> Float[Array, "*batch"]:
         """The perpendicular distance from the line to each point (broadcasting as
         `displacement`). Its gradient is 0, not NaN, at a point on the line."""
         return scaled_norm(self.displacement(points))
@@ -145,9 +147,9 @@ class Line3(AbstractManifold):
         """Whether `other` is the same (unoriented) line: |v̂ × v̂'| ≤ atol and
         |d − d'| ≤ atol. The default `atol` is √eps of the dtype."""
         dtype = self.rotation.wxyz.dtype
-        atol = jnp.sqrt(jnp.finfo(dtype).eps) if atol is None else atol
-        parallel = jnp.linalg.norm(jnp.cross(self.direction, other.direction), axis=-1) <= atol
-        return parallel & (jnp.linalg.norm(self.point - other.point, axis=-1) <= atol)
+        tolerance = jnp.sqrt(jnp.finfo(dtype).eps) if atol is None else atol
+        parallel = jnp.linalg.norm(jnp.cross(self.direction, other.direction), axis=-1) <= tolerance
+        return parallel & (jnp.linalg.norm(self.point - other.point, axis=-1) <= tolerance)
 
     # -- the chart ------------------------------------------------------------------
 
@@ -164,7 +166,7 @@ class Line3(AbstractManifold):
         direction = direction_chart(S2(self.rotation), tangent[..., :2])
         return Line3(direction.rotation, self.a + tangent[..., 2], self.b + tangent[..., 3])
 
-    def local(self, other: "Line3") -> Float[Array, "*batch 4"]:
+    def local(self, other: "Line3") -> Float[Array, "*batch 4"]:  # pyright: ignore[reportIncompatibleMethodOverride]  # the base's `other: Self`, which pyright reads as AbstractManifold; a concrete Module is final
         """(ωx, ωy, α, β), |(ωx, ωy)| ≤ π/2, with `self.retract(·)` the line `other`.
 
         `other` is first turned to the orientation nearer self's direction (a half

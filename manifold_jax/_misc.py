@@ -35,6 +35,7 @@ def safe_divide(numerator: ArrayLike, denominator: ArrayLike) -> Array:
     The "double where": the untaken branch divides by 1, so neither the value nor the
     derivative of the discarded quotient can be inf or NaN (a NaN in the untaken
     branch of a `jnp.where` still poisons its derivative)."""
+    denominator = jnp.asarray(denominator)
     positive = denominator > 0
     return jnp.where(positive, numerator / jnp.where(positive, denominator, 1), 0)
 

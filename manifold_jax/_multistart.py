@@ -22,7 +22,7 @@ Why it is built this way:
 
 import functools as ft
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import equinox as eqx
 import jax
@@ -43,7 +43,7 @@ def _leading_size(tree: PyTree, name: str) -> int:
         shapes = sorted({str(jnp.shape(leaf)) for leaf in leaves})
         raise ValueError(f"multistart: every array in {name} needs the same leading axis; got shapes {shapes}.")
     (size,) = sizes
-    return size
+    return cast(int, size)  # not None: refused above
 
 
 def _chunked(solve: Callable, batch: PyTree, chunk_size: int | None) -> PyTree:
@@ -166,7 +166,7 @@ def multistart(
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"multistart: chunk_size must be a positive integer or None; got {chunk_size!r}.")
     entry = _maximise if maximise else _minimise
-    solve_options = dict(
+    solve_options: dict[str, Any] = dict(
         solver=solver, max_steps=max_steps, throw=False, adjoint=adjoint, has_aux=has_aux, options=options
     )
 

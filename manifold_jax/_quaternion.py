@@ -25,8 +25,9 @@ def _small_angle_threshold(dtype) -> Float[Array, ""]:
     return jnp.sqrt(jnp.finfo(dtype).eps)
 
 
-def multiply(p: Float[Array, "*batch 4"], q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
-    """Hamilton product p ⊗ q (eq. 16): composes the rotations, q applied first."""
+def multiply(p: Float[Array, "*#batch 4"], q: Float[Array, "*#batch 4"]) -> Float[Array, "*batch 4"]:
+    """Hamilton product p ⊗ q (eq. 16): composes the rotations, q applied first. The
+    batch axes of p and q broadcast."""
     pw, px, py, pz = jnp.moveaxis(p, -1, 0)
     qw, qx, qy, qz = jnp.moveaxis(q, -1, 0)
     return jnp.stack(
@@ -151,8 +152,9 @@ def from_matrix(matrix: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 4"]:
     return jnp.where(q[..., :1] < 0, -q, q)
 
 
-def rotate(q: Float[Array, "*batch 4"], v: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3"]:
-    """ρ(q) v without forming the matrix (eq. 18): v + 2w(u×v) + 2u×(u×v)."""
+def rotate(q: Float[Array, "*#batch 4"], v: Float[Array, "*#batch 3"]) -> Float[Array, "*batch 3"]:
+    """ρ(q) v without forming the matrix (eq. 18): v + 2w(u×v) + 2u×(u×v). The batch
+    axes of q and v broadcast."""
     w = q[..., :1]
     u = q[..., 1:]
     u, v = jnp.broadcast_arrays(u, v)

@@ -93,7 +93,7 @@ def _with_loss(solver, loss: AbstractLoss | None):
 
 def _solve(fn, solver, loss, y0, args, *, options, max_steps, adjoint, throw) -> optx.Solution:
     """One solve of ½Σρ(|rᵢ|²) (½Σ|r|² for loss None); `fn` returns (residual, aux)."""
-    common = dict(options=options, has_aux=True, max_steps=max_steps, adjoint=adjoint, throw=throw)
+    common: dict[str, Any] = dict(options=options, has_aux=True, max_steps=max_steps, adjoint=adjoint, throw=throw)
     if isinstance(solver, optx.AbstractMinimiser):
         return optx.minimise(_RobustObjective(fn, loss), solver, y0, args, **common)
     return optx.least_squares(fn, _with_loss(solver, loss), y0, args, **common)

@@ -1,6 +1,6 @@
 """SE(3), rigid motions x ↦ R x + T, with the paper's product chart (eq. 10)."""
 
-from typing import ClassVar
+from typing import ClassVar, cast
 
 import equinox as eqx
 import jax
@@ -72,6 +72,8 @@ class SE3(AbstractManifold):
                 jnp.any(bad),
                 "SE3.from_matrix: the last row of a homogeneous matrix must be [0, 0, 0, 1].",
             )
+        # An Array (pyright narrows the Any of error_if's result back to the parameter's ArrayLike).
+        matrix = cast(Array, matrix)
         rotation = SO3.from_matrix(matrix[..., :3, :3], project=project)
         return cls(rotation, matrix[..., :3, 3])
 
@@ -92,7 +94,7 @@ class SE3(AbstractManifold):
 
         if jaxlie_group(motion) != "SE3":
             raise TypeError(f"SE3.from_jaxlie needs a jaxlie.SE3; got {type(motion).__name__}.")
-        return to_point(motion)
+        return cast(SE3, to_point(motion))
 
     def as_jaxlie(self):
         """This motion as a `jaxlie.SE3` (a batch for a batch); imports jaxlie."""
@@ -112,8 +114,8 @@ class SE3(AbstractManifold):
         last = jnp.zeros(self.batch_shape + (1, 4), upper.dtype).at[..., 3].set(1)
         return jnp.concatenate([upper, last], axis=-2)
 
-    def apply(self, x: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
-        """R x + T."""
+    def apply(self, x: Float[ArrayLike, "*#batch 3"]) -> Float[Array, "*batch 3"]:
+        """R x + T; the batch axes of the motion and of x broadcast."""
         return self.rotation.apply(x) + self.translation
 
     def inverse(self) -> "SE3":
@@ -139,7 +141,7 @@ class SE3(AbstractManifold):
         tangent = tangent.astype(self.translation.dtype)
         return SE3(self.rotation.retract_second_order(tangent[..., :3]), self.translation + tangent[..., 3:])
 
-    def local(self, other: "SE3") -> Float[Array, "*batch 6"]:
+    def local(self, other: "SE3") -> Float[Array, "*batch 6"]:  # pyright: ignore[reportIncompatibleMethodOverride]  # the base's `other: Self`, which pyright reads as AbstractManifold; a concrete Module is final
         """ξ = (ω, t), |ω| ≤ π, with `self.retract(ξ)` equal to `other`."""
         return jnp.concatenate([self.rotation.local(other.rotation), other.translation - self.translation], axis=-1)
 

@@ -1,6 +1,6 @@
 """SO(3) as unit quaternions, with the chart R(ω) = R0·exp(J(ω)) of eq. 2."""
 
-from typing import ClassVar
+from typing import ClassVar, cast
 
 import equinox as eqx
 import jax
@@ -82,7 +82,8 @@ class SO3(AbstractManifold):
         wxyz = refuse_nonfinite("SO3.from_quaternion", "wxyz", wxyz)
         wxyz, scale = scaled(wxyz)
         wxyz = eqx.error_if(wxyz, jnp.any(scale == 0), "SO3.from_quaternion: wxyz is zero; a rotation needs |q| > 0.")
-        return cls(quaternion.normalise(wxyz))
+        # An Array: pyright narrows error_if's result (a PyTree, i.e. Any) back to the parameter's ArrayLike.
+        return cls(quaternion.normalise(cast(Array, wxyz)))
 
     @classmethod
     def from_matrix(cls, matrix: Float[ArrayLike, "*batch 3 3"], *, project: bool = False) -> "SO3":
@@ -126,7 +127,8 @@ class SO3(AbstractManifold):
                 "SO3.from_matrix: not a rotation matrix (RᵀR ≠ I or det R ≠ 1); "
                 "pass project=True to use the nearest rotation.",
             )
-        return cls(quaternion.from_matrix(matrix))
+        # An Array (pyright narrows the Any of error_if's result back to the parameter's ArrayLike).
+        return cls(quaternion.from_matrix(cast(Array, matrix)))
 
     @classmethod
     def random(cls, key: PRNGKeyArray, shape: tuple[int, ...] = (), dtype=None) -> "SO3":
@@ -171,7 +173,7 @@ class SO3(AbstractManifold):
 
         if jaxlie_group(rotation) != "SO3":
             raise TypeError(f"SO3.from_jaxlie needs a jaxlie.SO3; got {type(rotation).__name__}.")
-        return to_point(rotation)
+        return cast(SO3, to_point(rotation))
 
     def as_jaxlie(self):
         """This rotation as a `jaxlie.SO3` (a batch for a batch); imports jaxlie."""
@@ -202,8 +204,8 @@ class SO3(AbstractManifold):
             return NotImplemented
         return SO3(quaternion.normalise(quaternion.multiply(self.wxyz, other.wxyz)))
 
-    def apply(self, v: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
-        """R v (eq. 18)."""
+    def apply(self, v: Float[ArrayLike, "*#batch 3"]) -> Float[Array, "*batch 3"]:
+        """R v (eq. 18); the batch axes of the rotation and of v broadcast."""
         v = jnp.asarray(v)
         check_last_axes("SO3.apply: v", v, (3,))
         return quaternion.rotate(self.wxyz, v)
@@ -222,7 +224,7 @@ class SO3(AbstractManifold):
         tangent = tangent.astype(self.wxyz.dtype)
         return SO3(quaternion.multiply(self.wxyz, quaternion.exp_second_order(tangent)))
 
-    def local(self, other: "SO3") -> Float[Array, "*batch 3"]:
+    def local(self, other: "SO3") -> Float[Array, "*batch 3"]:  # pyright: ignore[reportIncompatibleMethodOverride]  # the base's `other: Self`, which pyright reads as AbstractManifold; a concrete Module is final
         """The ω, |ω| ≤ π, with `self.retract(ω)` equal to `other` as a rotation."""
         return quaternion.log(quaternion.multiply(quaternion.conjugate(self.wxyz), other.wxyz))
 

@@ -161,7 +161,7 @@ class S2(AbstractManifold):
     def retract_second_order(self, tangent: Float[Array, "*batch 2"]) -> "S2":
         return S2(self.rotation.retract_second_order(_in_plane(tangent.astype(self.rotation.wxyz.dtype))))
 
-    def local(self, other: "S2") -> Float[Array, "*batch 2"]:
+    def local(self, other: "S2") -> Float[Array, "*batch 2"]:  # pyright: ignore[reportIncompatibleMethodOverride]  # the base's `other: Self`, which pyright reads as AbstractManifold; a concrete Module is final
         """The (ωx, ωy), |ω| ≤ π, with `self.retract(ω).vector == other.vector`."""
         omega, _ = chart_rotation(relative(self.rotation, other.rotation))
         return omega

@@ -30,7 +30,7 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float, PyTree, Scalar
+from jaxtyping import Array, Float, PyTree, Scalar
 
 
 class AbstractLoss(eqx.Module):
@@ -68,7 +68,7 @@ class Huber(AbstractLoss):
     ρ''(s) = 0 for s ≤ a², −a / (2 s^{3/2}) beyond.
     """
 
-    a: Float[ArrayLike, ""]
+    a: Float[Array, ""] | float
 
     def value(self, s):
         far = s > self.a**2
@@ -90,7 +90,7 @@ class Cauchy(AbstractLoss):
     ρ(s) = a² log(1 + s/a²); ρ'(s) = 1 / (1 + s/a²); ρ''(s) = −(1/a²) / (1 + s/a²)².
     """
 
-    a: Float[ArrayLike, ""]
+    a: Float[Array, ""] | float
 
     def value(self, s):
         return self.a**2 * jnp.log1p(s / self.a**2)
@@ -112,7 +112,7 @@ class GemanMcClure(AbstractLoss):
     a wrong minimum, which `graduated=True` avoids.
     """
 
-    a: Float[ArrayLike, ""]
+    a: Float[Array, ""] | float
 
     def value(self, s):
         return self.a**2 * s / (self.a**2 + s)
@@ -133,7 +133,7 @@ class TruncatedQuadratic(AbstractLoss):
     a local solve has nothing to go on.
     """
 
-    threshold: Float[ArrayLike, ""]
+    threshold: Float[Array, ""] | float
 
     def value(self, s):
         return jnp.minimum(s, self.threshold**2)
@@ -151,8 +151,8 @@ class _TruncatedQuadraticSurrogate(AbstractLoss):
     up to (μ+1)/μ c̄²; c̄² beyond. Convex as μ → 0 (linear in √s over the middle band,
     which then covers almost everything), the truncated quadratic as μ → ∞."""
 
-    threshold: Float[ArrayLike, ""]
-    mu: Float[ArrayLike, ""]
+    threshold: Float[Array, ""] | float
+    mu: Float[Array, ""] | float
 
     def _band(self, s):
         c2 = self.threshold**2
@@ -199,5 +199,6 @@ def squared_norms(residual: PyTree) -> Float[Array, " blocks"]:
 def robust_cost(loss: AbstractLoss | None, residual: PyTree) -> Scalar:
     """½ Σᵢ ρ(|rᵢ|²) over the residual blocks; ½Σ r² when `loss` is None."""
     if loss is None:
-        return 0.5 * sum(jnp.sum(r**2) for r in jax.tree.leaves(residual))
+        # An array also for a residual without leaves (a weakly typed 0, not the float 0.0).
+        return jnp.asarray(0.5 * sum(jnp.sum(r**2) for r in jax.tree.leaves(residual)))
     return 0.5 * jnp.sum(loss.value(squared_norms(residual)))
