@@ -269,9 +269,10 @@ def batch_minimise(
         sequential `lax.map` over balanced chunks), which bounds the working memory
         for very large B. Each chunk's loop stops at its own slowest problem, so
         chunks also save time when convergence speeds vary. `None` (default): 1024
-        on CPU devices (measured 2× faster than one batch of 10⁴, and it avoids a
-        jaxlib deadlock with several CPU devices; see `_CPU_CHUNK`), the whole
-        shard on accelerators. Same answers, up to the last bits (see below).
+        on CPU devices (faster than one batch from about 10⁴ problems on, whose state
+        leaves the caches: benchmarks/NOTES.md, "Scaling"; and it avoids a jaxlib
+        deadlock with several CPU devices; see `_CPU_CHUNK`), the whole shard on
+        accelerators. Same answers, up to the last bits (see below).
     - `devices`: the devices to shard over; default `jax.devices()` (all of them,
         on every host). Pass `[jax.devices()[0]]` for a single-device solve.
     - `fixed_steps`: run exactly `max_steps` iterations of the loop (a `lax.scan`)
