@@ -38,7 +38,8 @@ markdown_extensions:
 plugins:
   - search
   # The notebooks are stored without outputs (tests/test_notebooks.py runs them);
-  # the site shows their code and text, not executed.
+  # the site shows their code and text, not executed. Each .ipynb is generated from
+  # its jupytext source notebooks/NN_name.py.
   - mkdocs-jupyter:
       execute: false
       include: ["notebooks/*.ipynb"]
@@ -64,8 +65,10 @@ plugins:
             separate_signature: true
             merge_init_into_class: true
 
+# The notebooks' .py sources (jupytext pairs of the .ipynb pages) and their config.
 exclude_docs: |
-  notebooks/_build.py
+  notebooks/*.py
+  notebooks/jupytext.toml
 
 nav:
   - Home: index.md

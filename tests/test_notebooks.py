@@ -1,13 +1,15 @@
 """The notebooks run top to bottom without error, and match their source.
 
-Each notebook in notebooks/ is executed in a fresh kernel running *this* interpreter
+Each notebook is a jupytext pair (notebooks/jupytext.toml): `NN_name.py` in percent
+format is the source, `NN_name.ipynb` is generated from it (`jupytext --sync`) and
+committed without outputs; a pair out of sync fails here. Each .ipynb is executed in
+a fresh kernel running *this* interpreter
 (`sys.executable`), whatever kernels Jupyter has installed: a kernelspec pointing at
 it is written to a temporary JUPYTER_PATH. The notebooks assert the claims they make
 (against SVD, PCA, eigenvector and finite-difference oracles), so an error in any
 cell fails the test. Deselect these with `-k "not notebook"`.
 """
 
-import importlib.util
 import json
 import pathlib
 import sys
@@ -17,14 +19,15 @@ import pytest
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
+jupytext = pytest.importorskip("jupytext")
 
 NOTEBOOK_DIR = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("[0-9][0-9]_*.ipynb"))
 KERNEL_NAME = "manifold-jax-tests"
 
 # A hang guard for a whole notebook (kernel start included), not a benchmark: each
-# notebook takes well under a minute on 2 CPU cores, and a slow CI machine must not
-# turn that into a failure.
+# notebook takes seconds on 2 CPU cores, and a slow CI machine must not turn that
+# into a failure.
 NOTEBOOK_TIMEOUT_S = 300
 
 # The notebooks that must draw at least one matplotlib figure.
@@ -35,13 +38,6 @@ PLOTTING = {
     "04_related_manifolds",
     "05_batch_and_differentiate",
 }
-
-
-def _load_build_module():
-    spec = importlib.util.spec_from_file_location("notebook_build", NOTEBOOK_DIR / "_build.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture
@@ -63,15 +59,17 @@ def this_interpreter_kernel(tmp_path, monkeypatch):
 
 def test_there_are_five_notebooks():
     assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05"]
+    sources = sorted(NOTEBOOK_DIR.glob("[0-9][0-9]_*.py"))
+    assert [p.stem for p in sources] == [p.stem for p in NOTEBOOKS], "every notebook is a .py/.ipynb pair"
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_matches_its_source(path):
-    """The committed .ipynb is what notebooks/_build.py writes, with no outputs."""
+    """The committed .ipynb has the cells of its .py source, and no outputs."""
     committed = nbformat.read(path, as_version=4)
-    built = _load_build_module().build(path.stem)
-    assert [(c.cell_type, c.source) for c in committed.cells] == [(c.cell_type, c.source) for c in built.cells], (
-        f"{path.name} is out of date: run `python notebooks/_build.py`."
+    source = jupytext.read(path.with_suffix(".py"), fmt="py:percent")
+    assert [(c.cell_type, c.source) for c in committed.cells] == [(c.cell_type, c.source) for c in source.cells], (
+        f"{path.name} is out of sync with {path.stem}.py: run `jupytext --sync notebooks/{path.stem}.py`."
     )
     for cell in committed.cells:
         if cell.cell_type == "code":
