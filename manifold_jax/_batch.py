@@ -60,9 +60,10 @@ except ImportError:  # pragma: no cover - depends on the installed jax
 _AXIS = "batch"
 
 # The default chunk on CPU devices, for two measured reasons (Wahba fits, float64):
-# - speed: chunks of about 10³ were about twice as fast as one batch of 10⁴ (a chunk's
+# - speed: chunks of about 10³ are faster than one batch of 10⁴ or more (a chunk's
 #   solver state stays in cache, and each chunk stops at its own slowest problem;
-#   `python benchmarks/batch_throughput.py`, figures in benchmarks/NOTES.md);
+#   `python benchmarks/batch_throughput.py` and `scaling.py`, figures in
+#   benchmarks/NOTES.md, "Scaling");
 # - a deadlock: several CPU devices in one process (`--xla_force_host_platform_
 #   device_count`, the way to test sharding without accelerators) share one thread
 #   pool, and jaxlib 0.10's batched LAPACK kernels (the Hessians' eigendecompositions)
