@@ -12,11 +12,12 @@ from ._solver import AbstractChartSolver
 from ._trust_region import newton_step, trust_region_step
 
 # The tangent dimension from which `Newton(hessian="auto")` works with Hessian-vector
-# products (Steihaug–Toint CG) instead of a dense H: where, on a rotation-averaging
-# objective, a dense step started to cost more than a CG step
-# (`python benchmarks/hessian_operator.py`; figures in benchmarks/NOTES.md,
-# "dense or operator").
-OPERATOR_THRESHOLD = 300
+# products (Steihaug–Toint CG) instead of a dense H: on a rotation-averaging objective
+# the two steps cost about the same at n = 30, and the dense one several times more
+# from n = 60 on, growing like n³ (`python benchmarks/hessian_operator.py`; figures
+# in benchmarks/NOTES.md, "dense or operator"). Below it the dense path's evidence of
+# a minimum (every eigenvalue) is kept.
+OPERATOR_THRESHOLD = 60
 
 _HESSIAN_CHOICES = ("auto", "dense", "operator")
 

@@ -286,18 +286,30 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         candidate = result.interior & solved & (newton_norm <= jnp.maximum(tolerance, cap))
 
         def evidence():
-            smallest, largest, smallest_positive = lanczos_extremes(hvp, n, grad.dtype)
+            smallest, largest, smallest_positive, lowest = lanczos_extremes(hvp, n, grad.dtype)
             convex = smallest >= -n * jnp.finfo(grad.dtype).eps * jnp.abs(largest)
             condition = safe_divide(jnp.abs(largest), smallest_positive)
             condition = jnp.where(jnp.isfinite(smallest_positive), condition, 1)
             at_floor = self._at_rounding_floor(y, condition, newton_norm, state.newton_norm, dtype, tolerance)
-            return convex & ((newton_norm <= tolerance) | at_floor)
+            return convex & ((newton_norm <= tolerance) | at_floor), ~convex, lowest, smallest
 
-        converged = jax.lax.cond(candidate, evidence, lambda: jnp.array(False))
-        proposed, is_newton = result.step, result.interior
+        def no_evidence():
+            zero = jnp.zeros((), grad.dtype)
+            return jnp.array(False), jnp.array(False), jnp.zeros_like(grad), zero
+
+        converged, saddle, lowest, lowest_curvature = jax.lax.cond(candidate, evidence, no_evidence)
+        # At a saddle that g's Krylov space does not see (CG found the Newton step but
+        # Lanczos found negative curvature), step to the boundary along the negative
+        # Ritz direction, downhill, as the dense path's hard case does (the Ritz value
+        # is the Rayleigh quotient of its unit vector).
+        escape = radius * jnp.where(grad @ lowest > 0, -lowest, lowest)
+        proposed = jnp.where(saddle, escape, result.step)
+        grad_dot_step = jnp.where(saddle, grad @ escape, result.grad_dot_step)
+        curvature = jnp.where(saddle, radius**2 * lowest_curvature, result.curvature)
+        is_newton = result.interior & ~saddle
         limit = step_limit(y, proposed)
         proposed, is_newton = proposed * limit, is_newton & (limit >= 1)
-        decrease = -(limit * result.grad_dot_step + 0.5 * limit**2 * result.curvature)
+        decrease = -(limit * grad_dot_step + 0.5 * limit**2 * curvature)
         finite = jnp.all(jnp.isfinite(blocks)) & jnp.all(jnp.isfinite(result.step)) & jnp.isfinite(decrease)
         return _Plan(converged, newton_norm, proposed, is_newton, decrease, finite)
 
@@ -369,7 +381,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         if self.uses_operator(state.grad.shape[0]):
             # No dense Hessian: the extreme eigenvalues are Lanczos estimates at y.
             _, hvp = chart_hvp(fn, y, args)
-            smallest, largest, _ = lanczos_extremes(hvp, state.grad.shape[0], state.f.dtype)
+            smallest, largest, _, _ = lanczos_extremes(hvp, state.grad.shape[0], state.f.dtype)
             stats = {
                 "value": state.f,
                 "grad_norm": scaled_norm(state.grad),

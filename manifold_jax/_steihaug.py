@@ -122,12 +122,10 @@ def block_diagonal(
     safe_index = np.where(valid, index, 0)
     rounds = weights.shape[0]
 
-    def probe(c, a):
-        values = jnp.where(valid[:, a], weights[c], 0).astype(dtype)
-        return jnp.zeros((n,), dtype).at[safe_index[:, a]].add(values)
-
-    probes = jnp.stack([probe(c, a) for c in range(rounds) for a in range(b)])  # (r·b, n)
-    products = jax.vmap(hvp)(probes).reshape(rounds, b, n)
+    # probes[c, a] = Σ_i weights[c, i]·e_a in block i.
+    values = jnp.where(valid.T[None], weights[:, None, :], 0).astype(dtype)  # (r, b, K)
+    probes = jnp.zeros((rounds, b, n), dtype).at[:, np.arange(b)[:, None], safe_index.T].add(values)
+    products = jax.vmap(hvp)(probes.reshape(rounds * b, n)).reshape(rounds, b, n)
     gathered = jnp.where(valid[None, None], products[:, :, safe_index], 0)  # (r, a, K, row)
     weighted = jnp.einsum("ck,cakr->kra", weights.astype(dtype), gathered)
     blocks = weighted / jnp.sum(weights.astype(dtype) ** 2, axis=0)[:, None, None]
@@ -391,7 +389,7 @@ def steihaug(
 
 def lanczos_extremes(
     hvp: Callable[[Float[Array, " n"]], Float[Array, " n"]], n: int, dtype, steps: int | None = None
-) -> tuple[Scalar, Scalar, Scalar]:
+) -> tuple[Scalar, Scalar, Scalar, Float[Array, " n"]]:
     """Estimates of H's smallest and largest eigenvalues, and of its smallest one
     above the rounding level of the largest (the curvature a condition number uses).
 
@@ -402,7 +400,8 @@ def lanczos_extremes(
     that converges to it, fast for the extremes of the spectrum; an estimate, not a
     certificate (see `Newton`'s **Hessian**).
 
-    **Returns:** `(smallest, largest, smallest_positive)`, Ritz values.
+    **Returns:** `(smallest, largest, smallest_positive, lowest_vector)`: Ritz values,
+    and the unit Ritz vector of the smallest (the direction a step leaves a saddle by).
     """
     m = min(n, _LANCZOS_STEPS) if steps is None else min(n, steps)
     eps = jnp.finfo(dtype).eps
@@ -428,11 +427,13 @@ def lanczos_extremes(
 
     basis = jnp.zeros((m, n), dtype).at[0].set(v0)
     init = (basis, jnp.zeros((m,), dtype), jnp.zeros((m,), dtype), jnp.array(False))
-    _, alphas, betas, _ = jax.lax.fori_loop(0, m, body, init)
+    basis, alphas, betas, _ = jax.lax.fori_loop(0, m, body, init)
     tridiagonal = jnp.diag(alphas) + jnp.diag(betas[:-1], 1) + jnp.diag(betas[:-1], -1)
-    ritz = jnp.linalg.eigvalsh(tridiagonal)
+    ritz, vectors = jnp.linalg.eigh(tridiagonal)
+    lowest = basis.T @ vectors[:, 0]
+    lowest = lowest * safe_divide(1, safe_norm(lowest))
     largest_abs = jnp.max(jnp.abs(ritz))
     flat = jnp.abs(ritz) <= n * eps * largest_abs
     positive = (ritz > 0) & ~flat
     smallest_positive = jnp.min(jnp.where(positive, ritz, jnp.inf))
-    return ritz[0], ritz[-1], smallest_positive
+    return ritz[0], ritz[-1], smallest_positive, lowest

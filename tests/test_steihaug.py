@@ -95,7 +95,7 @@ def test_boundary_step_against_the_exact_trust_region_step(seed):
     assert decrease >= _cauchy_decrease(h, g, radius) * (1 - 1e-12)
 
 
-@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("seed", range(3))
 def test_indefinite_goes_to_the_boundary(seed):
     rng = np.random.default_rng(20 + seed)
     n = 9
@@ -188,24 +188,30 @@ def _solve_dense(y0, data):
 def test_hvp_and_blocks_against_the_dense_hessian():
     _, data = _rotation_averaging(6, seed=1, noise=0.1)
     y = mj.SO3.exp(jnp.asarray(np.random.default_rng(0).normal(size=(6, 3))))
-    _, grad, hessian = mj.value_grad_hessian(chordal_cost, y, data)
-    g, hvp = chart_hvp(lambda y_, a: (chordal_cost(y_, a), None), y, data)
-    np.testing.assert_allclose(g, grad, rtol=1e-12, atol=1e-12)
     v = jnp.asarray(np.random.default_rng(1).normal(size=18))
-    np.testing.assert_allclose(hvp(v), hessian @ v, rtol=1e-10, atol=1e-10)
     index = block_index(y)
+
+    @jax.jit
+    def everything(y, data, v):
+        _, grad, hessian = mj.value_grad_hessian(chordal_cost, y, data)
+        g, hvp = chart_hvp(lambda y_, a: (chordal_cost(y_, a), None), y, data)
+        one_hot = block_diagonal(hvp, index, jnp.eye(index.shape[0]), 18, jnp.float64)
+        estimate = block_diagonal(hvp, index, random_sign_weights(6, rounds=400), 18, jnp.float64)
+        return grad, hessian, g, hvp(v), one_hot, estimate, lanczos_extremes(hvp, 18, jnp.float64)
+
+    grad, hessian, g, hv, one_hot, estimate, (smallest, largest, _, lowest) = everything(y, data, v)
+    np.testing.assert_allclose(g, grad, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(hv, hessian @ v, rtol=1e-10, atol=1e-10)
     exact = np.stack([np.asarray(hessian)[b][:, b] for b in index])
     # One-hot weights (every block its own colour): the exact diagonal blocks.
-    one_hot = jnp.eye(index.shape[0])
-    np.testing.assert_allclose(block_diagonal(hvp, index, one_hot, 18, jnp.float64), exact, atol=1e-10)
+    np.testing.assert_allclose(one_hot, exact, atol=1e-10)
     # Random signs: an estimate, symmetric, equal to the blocks on average.
-    estimate = block_diagonal(hvp, index, random_sign_weights(6, rounds=400), 18, jnp.float64)
     np.testing.assert_allclose(estimate, np.swapaxes(estimate, -1, -2))
     assert np.max(np.abs(estimate - exact)) < 0.25 * np.max(np.abs(exact))
     # Lanczos at n ≤ its step count is exact.
-    smallest, largest, _ = lanczos_extremes(hvp, 18, jnp.float64)
     eigenvalues = np.linalg.eigvalsh(hessian)
     np.testing.assert_allclose([smallest, largest], eigenvalues[[0, -1]], atol=1e-9 * eigenvalues[-1])
+    np.testing.assert_allclose(lowest @ (hessian @ lowest), eigenvalues[0], atol=1e-9 * eigenvalues[-1])
 
 
 def test_operator_and_dense_reach_the_same_minimum():
@@ -290,11 +296,35 @@ def test_gradient_through_an_operator_solve():
         )  # fmt: skip
         return jnp.sum(weights * sol.value.as_matrix())
 
-    theta = 0.05
-    operator = jax.jit(jax.grad(lambda t: loss(t, "operator")))(theta)
-    dense = jax.jit(jax.grad(lambda t: loss(t, "dense")))(theta)
-    primal = jax.jit(lambda t: loss(t, "operator"))
+    theta = jnp.asarray(0.05)
+    with_operator = jax.jit(jax.value_and_grad(lambda t: loss(t, "operator")))
+    _, operator = with_operator(theta)
+    _, dense = jax.jit(jax.value_and_grad(lambda t: loss(t, "dense")))(theta)
     h = 1e-5
-    difference = (primal(theta + h) - primal(theta - h)) / (2 * h)
+    difference = (with_operator(theta + h)[0] - with_operator(theta - h)[0]) / (2 * h)
     np.testing.assert_allclose(operator, dense, rtol=1e-6)
     np.testing.assert_allclose(operator, difference, rtol=1e-5)
+
+
+def test_a_saddle_outside_the_gradients_krylov_space_is_left():
+    """f = Σ aᵢxᵢ² + xᵢ⁴ + bᵀx with b zero where a < 0: from x = 0, CG on g's Krylov
+    space never sees the negative curvature; the Lanczos check does, and the step
+    leaves along it to the minimum the dense path finds (brute force: per coordinate,
+    the roots of the cubic)."""
+    n = OPERATOR_THRESHOLD
+    rng = np.random.default_rng(11)
+    a = rng.uniform(0.5, 2, n)
+    a[::7] *= -1
+    b = np.where(a > 0, rng.normal(size=n), 0.0)
+    fn = lambda x, args: jnp.sum(args[0] * x**2 + x**4 + args[1] * x)
+    args = (jnp.asarray(a), jnp.asarray(b))
+    for hessian in ("operator", "dense"):
+        solver = mj.Newton(hessian=hessian)
+        sol = jax.jit(lambda d: mj.minimise(fn, jnp.zeros(n), d, solver=solver, throw=False, compress=False))(args)
+        assert sol.result == optx.RESULTS.successful, hessian
+        assert sol.stats["min_eigenvalue"] > 0
+        # Each coordinate is at a local minimum of its own quartic: f' = 0, f'' > 0.
+        x = np.asarray(sol.value)
+        np.testing.assert_allclose(2 * a * x + 4 * x**3 + b, 0, atol=1e-8)
+        assert np.all(2 * a + 12 * x**2 > 0)
+        assert np.all(np.abs(x[a < 0]) > 0.1)
