@@ -40,7 +40,6 @@ integers, in any order, not necessarily contiguous: they are mapped to 0..K−1 
 the order of their lines, and kept in `G2OFile.ids` for `write`.
 """
 
-import math
 import os
 import tempfile
 import warnings
@@ -61,6 +60,8 @@ _VERTEX = "VERTEX_SE3:QUAT"
 _EDGE = "EDGE_SE3:QUAT"
 _VERTEX_FIELDS = 9  # tag, id, 7 numbers
 _EDGE_FIELDS = 31  # tag, two ids, 7 numbers, 21 information entries
+_POSE_NAMES = "x y z qx qy qz qw".split()
+_EDGE_NAMES = _POSE_NAMES + [f"information entry {k + 1}" for k in range(21)]
 _UPPER = np.triu_indices(6)
 # (t, R) ↔ (R, t): the permutation is its own inverse.
 _SWAP = np.array([3, 4, 5, 0, 1, 2])
@@ -93,16 +94,6 @@ class _Error(Exception):
         self.line, self.message = line, message
 
 
-def _number(token: str, line: int, what: str) -> float:
-    try:
-        value = float(token)
-    except ValueError:
-        raise _Error(line, f"expected a number for {what}, got {token!r}") from None
-    if not math.isfinite(value):
-        raise _Error(line, f"expected a finite number for {what}, got {token!r}")
-    return value
-
-
 def _id(token: str, line: int, what: str) -> int:
     try:
         value = int(token)
@@ -113,26 +104,45 @@ def _id(token: str, line: int, what: str) -> int:
     return value
 
 
-def _quaternion(numbers: list[float], line: int) -> np.ndarray:
-    """wxyz from the file's qx qy qz qw, normalised unless already unit."""
-    x, y, z, w = numbers
-    q = np.array([w, x, y, z])
-    norm = math.sqrt(float(q @ q))
-    if norm == 0:
-        raise _Error(line, "expected a nonzero quaternion qx qy qz qw, got all zeros")
-    if abs(norm - 1) > 8 * np.finfo(np.float64).eps:
-        q = q / norm
-    return q
-
-
 def _fields(tokens: list[str], expected: int, tag: str, layout: str, line: int) -> None:
     if len(tokens) != expected:
         raise _Error(line, f"expected {expected} fields for {tag} ({layout}), got {len(tokens)}")
 
 
+def _numbers(rows: list[list[str]], lines: list[int], names: list[str]) -> np.ndarray:
+    """The rows of number fields as a float64 array (n, len(names)), converted in bulk;
+    the first field that is not a finite number is named with its line."""
+    try:
+        values = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
+    except ValueError:
+        for row, line in zip(rows, lines):
+            for token, name in zip(row, names):
+                try:
+                    float(token)
+                except ValueError:
+                    raise _Error(line, f"expected a number for {name}, got {token!r}") from None
+        raise
+    bad = ~np.isfinite(values)
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise _Error(lines[r], f"expected a finite number for {names[c]}, got {rows[r][c]!r}")
+    return values
+
+
+def _quaternions(xyzw: np.ndarray, lines: list[int]) -> np.ndarray:
+    """wxyz from the file's qx qy qz qw, normalised unless already unit within 8 eps."""
+    q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
+    norm = np.sqrt(np.sum(q**2, axis=1, keepdims=True))
+    if (norm == 0).any():
+        raise _Error(lines[int(np.flatnonzero(norm[:, 0] == 0)[0])], "expected a nonzero quaternion qx qy qz qw")
+    unit = np.abs(norm - 1) <= 8 * np.finfo(np.float64).eps
+    return np.where(unit, q, q / norm)
+
+
 def _parse(path: str, unknown: str):
-    vertices: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # id -> (line, t, wxyz)
-    edges = []  # (line, id_i, id_j, t, wxyz, upper)
+    vertex_ids: dict[int, int] = {}  # id -> line
+    vertex_lines, vertex_rows = [], []
+    edge_lines, edge_ids, edge_rows = [], [], []
     skipped: Counter = Counter()
     with open(path, encoding="utf-8") as file:
         for number, text in enumerate(file, start=1):
@@ -143,19 +153,20 @@ def _parse(path: str, unknown: str):
             if tag == _VERTEX:
                 _fields(tokens, _VERTEX_FIELDS, tag, "id x y z qx qy qz qw", number)
                 vertex = _id(tokens[1], number, "the vertex")
-                values = [_number(t, number, name) for t, name in zip(tokens[2:], "x y z qx qy qz qw".split())]
-                if vertex in vertices:
-                    raise _Error(number, f"vertex id {vertex} is defined twice (first on line {vertices[vertex][0]})")
-                vertices[vertex] = (number, np.array(values[:3]), _quaternion(values[3:], number))
+                if vertex in vertex_ids:
+                    raise _Error(number, f"vertex id {vertex} is defined twice (first on line {vertex_ids[vertex]})")
+                vertex_ids[vertex] = number
+                vertex_lines.append(number)
+                vertex_rows.append(tokens[2:])
             elif tag == _EDGE:
                 _fields(tokens, _EDGE_FIELDS, tag, "i j x y z qx qy qz qw and 21 information entries", number)
                 a = _id(tokens[1], number, "the edge's first vertex")
                 b = _id(tokens[2], number, "the edge's second vertex")
                 if a == b:
                     raise _Error(number, f"expected an edge between two vertices, got vertex {a} to itself")
-                names = "x y z qx qy qz qw".split() + [f"information entry {k + 1}" for k in range(21)]
-                values = [_number(t, number, name) for t, name in zip(tokens[3:], names)]
-                edges.append((number, a, b, np.array(values[:3]), _quaternion(values[3:7], number), values[7:]))
+                edge_lines.append(number)
+                edge_ids.append((a, b))
+                edge_rows.append(tokens[3:])
             elif unknown == "skip":
                 skipped[tag] += 1
             else:
@@ -164,7 +175,15 @@ def _parse(path: str, unknown: str):
                     f"expected a {_VERTEX} or {_EDGE} line, got tag {tag!r} "
                     "(pass unknown='skip' to skip lines with other tags)",
                 )
-    return vertices, edges, skipped
+    vertices = _numbers(vertex_rows, vertex_lines, _POSE_NAMES)
+    edges = _numbers(edge_rows, edge_lines, _EDGE_NAMES)
+    vertex_wxyz = _quaternions(vertices[:, 3:], vertex_lines)
+    edge_wxyz = _quaternions(edges[:, 3:7], edge_lines)
+    return (
+        (list(vertex_ids), vertices[:, :3], vertex_wxyz),
+        (edge_lines, edge_ids, edges[:, :3], edge_wxyz, edges[:, 7:]),
+        skipped,
+    )
 
 
 def _positive_definite(matrices: np.ndarray) -> np.ndarray:
@@ -205,22 +224,21 @@ def read(path: str | os.PathLike, *, dtype=None, unknown: str = "error") -> G2OF
         raise ValueError(f"g2o.read: unknown must be 'error' or 'skip'; got {unknown!r}.")
     path = os.fspath(path)
     try:
-        vertices, edges, skipped = _parse(path, unknown)
-        if not vertices:
+        (ids, translation, wxyz), (lines, pairs, t_edge, q_edge, upper), skipped = _parse(path, unknown)
+        if not ids:
             raise _Error(0, f"expected at least one {_VERTEX} line, found none")
-        index = {vertex: k for k, vertex in enumerate(vertices)}
-        upper = np.array([e[5] for e in edges], dtype=np.float64).reshape(len(edges), 21)
-        information = np.zeros((len(edges), 6, 6))
-        information[:, _UPPER[0], _UPPER[1]] = upper
-        information[:, _UPPER[1], _UPPER[0]] = upper
-        for number, a, b, *_rest in edges:
-            for vertex in (a, b):
+        index = {vertex: k for k, vertex in enumerate(ids)}
+        for number, pair in zip(lines, pairs):
+            for vertex in pair:
                 if vertex not in index:
                     raise _Error(number, f"expected a vertex id defined by a {_VERTEX} line, got {vertex}")
+        m = len(lines)
+        information = np.zeros((m, 6, 6))
+        information[:, _UPPER[0], _UPPER[1]] = upper
+        information[:, _UPPER[1], _UPPER[0]] = upper
         good = _positive_definite(information)
         if not good.all():
-            number = edges[int(np.flatnonzero(~good)[0])][0]
-            raise _Error(number, "expected a positive-definite information matrix")
+            raise _Error(lines[int(np.flatnonzero(~good)[0])], "expected a positive-definite information matrix")
     except _Error as error:
         where = f"line {error.line}" if error.line else "the file"
         raise ValueError(f"g2o.read: {path}, {where}: {error.message}.") from None
@@ -228,18 +246,13 @@ def read(path: str | os.PathLike, *, dtype=None, unknown: str = "error") -> G2OF
         summary = ", ".join(f"{count} {tag}" for tag, count in skipped.items())
         warnings.warn(f"g2o.read: {path}: skipped lines with unsupported tags: {summary}.", stacklevel=2)
     dtype = floating(0.0, dtype).dtype
-    ids = np.array(list(vertices), dtype=np.int64)
-    translation = np.array([vertices[v][1] for v in vertices])
-    wxyz = np.array([vertices[v][2] for v in vertices])
     poses = SE3(SO3(jnp.asarray(wxyz, dtype)), jnp.asarray(translation, dtype))
-    m = len(edges)
-    i = np.array([index[e[1]] for e in edges], dtype=np.int32)
-    j = np.array([index[e[2]] for e in edges], dtype=np.int32)
-    t_edge = np.array([e[3] for e in edges]).reshape(m, 3)
-    q_edge = np.array([e[4] for e in edges]).reshape(m, 4)
+    i = np.array([index[a] for a, _ in pairs], dtype=np.int32).reshape(m)
+    j = np.array([index[b] for _, b in pairs], dtype=np.int32).reshape(m)
     information = information[:, _SWAP][:, :, _SWAP]
     measurements = SE3(SO3(jnp.asarray(q_edge, dtype)), jnp.asarray(t_edge, dtype))
     graph = PoseGraph(jnp.asarray(i), jnp.asarray(j), measurements, jnp.asarray(information, dtype), num_nodes=len(ids))
+    ids = np.array(ids, dtype=np.int64)
     return G2OFile(poses=poses, graph=graph, ids=ids)
 
 
