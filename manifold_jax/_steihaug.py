@@ -46,7 +46,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
+from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar, ScalarLike
 
 from ._chart import chart_origin, pullback
 from ._manifold import _leaf_size, _leaves, is_point
@@ -216,13 +216,13 @@ def _to_boundary(p, d, radius):
 def steihaug(
     hvp: Callable[[Float[Array, " n"]], Float[Array, " n"]],
     grad: Float[Array, " n"],
-    radius: Scalar,
+    radius: ScalarLike,
     *,
     precondition: Callable[[Float[Array, " n"]], Float[Array, " n"]] | None = None,
     max_steps: int | None = None,
-    forcing: Scalar | None = None,
-    curvature_scale: Scalar | None = None,
-    length: Scalar = 1.0,
+    forcing: ScalarLike | None = None,
+    curvature_scale: ScalarLike | None = None,
+    length: ScalarLike = 1.0,
 ) -> SteihaugResult:
     """Steihaug–Toint truncated CG for min gᵀp + ½pᵀHp subject to |p|₂ ≤ `radius`.
 
