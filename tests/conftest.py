@@ -7,8 +7,15 @@ random examples instead)."""
 
 import os
 
-import jax
-from hypothesis import settings
+# The suite is dominated by XLA's compilation of many small solves, not by running
+# them: LLVM's cheaper optimisation level compiles a quarter faster here and changes
+# nothing the tests check (the code generated computes the same operations). Set
+# before the backend starts; subprocesses (the CLI, the sharding test) inherit it.
+_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
+
+import jax  # noqa: E402
+from hypothesis import settings  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 os.environ.setdefault("MANIFOLD_JAX_COMPILE_CACHE", "off")
