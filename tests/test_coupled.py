@@ -252,8 +252,8 @@ def rotation_derivatives(point, graph):
         kind: chart_derivatives(functools.partial(rotation_averaging_cost, kind=kind), point, graph)
         for kind in ("geodesic", "chordal")
     }
-    ambient = {  # the raw quaternion leaves, jax.hessian
-        kind: jax.hessian(lambda q: rotation_averaging_cost(mj.SO3(q), graph, kind=kind))(point.wxyz)
+    ambient = {  # the raw quaternion leaves, jax.grad (the chart Hessian above covers second order)
+        kind: jax.grad(lambda q: rotation_averaging_cost(mj.SO3(q), graph, kind=kind))(point.wxyz)
         for kind in ("geodesic", "chordal")
     }
     return chart, ambient
