@@ -6,7 +6,7 @@ current point, its gradient and Hessian at ω = 0 give a Newton step, and a
 quaternion multiplication re-centres the chart.
 """
 
-from . import losses as losses, manifold as manifold, objectives as objectives
+from . import g2o as g2o, losses as losses, manifold as manifold, objectives as objectives
 from ._adjoint import ImplicitAdjoint as ImplicitAdjoint
 from ._batch import batch_minimise as batch_minimise
 from ._chart import value_grad_hessian as value_grad_hessian
