@@ -27,6 +27,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float, Int, Scalar
 
 from . import _quaternion as quaternion
@@ -38,7 +39,7 @@ from .losses import AbstractLoss, robust_cost
 
 
 def _concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+    return not isinstance(x, Tracer)
 
 
 def _edge_indices(name: str, i, j, m_expected: int | None, num_nodes: int | None) -> tuple:

@@ -44,6 +44,7 @@ import os
 import tempfile
 import warnings
 from collections import Counter
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -109,7 +110,7 @@ def _fields(tokens: list[str], expected: int, tag: str, layout: str, line: int) 
         raise _Error(line, f"expected {expected} fields for {tag} ({layout}), got {len(tokens)}")
 
 
-def _numbers(rows: list[list[str]], lines: list[int], names: list[str]) -> np.ndarray:
+def _numbers(rows: list[list[str]], lines: list[int], names: Sequence[str]) -> np.ndarray:
     """The rows of number fields as a float64 array (n, len(names)), converted in bulk;
     the first field that is not a finite number is named with its line."""
     try:

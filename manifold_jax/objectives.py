@@ -32,6 +32,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import ArrayLike, Float, Scalar
 
 from ._misc import scaled_norm
@@ -57,7 +58,7 @@ def _namespace(*arrays):
 def _refuse(xp, token, bad, message: str, name: str = "wahba_data"):
     """A `ValueError` naming the first bad problem when `bad` (*batch,) is concrete,
     else (traced) an `eqx.error_if` on `token`. Returns `token`."""
-    if xp is np or not isinstance(bad, jax.core.Tracer):
+    if xp is np or not isinstance(bad, Tracer):
         bad = np.asarray(bad)
         if bad.any():
             where = np.unravel_index(np.flatnonzero(bad)[0], bad.shape) if bad.ndim else ()
@@ -305,7 +306,7 @@ def wahba_cost(rotation: SO3, data: WahbaData) -> Float[Scalar, "*batch"]:
     O(1) in the number of points. Batched rotations and data broadcast to a batch of
     costs."""
     residual = data.u - jnp.swapaxes(rotation.as_matrix() @ jnp.swapaxes(data.v, -1, -2), -1, -2)
-    return data.offset + jnp.sum(residual**2, axis=(-1, -2))
+    return jnp.asarray(data.offset) + jnp.sum(residual**2, axis=(-1, -2))
 
 
 # -- coupled problems: rotation averaging and pose graphs (manifold_jax/_coupled.py) ---------
