@@ -1,101 +1,290 @@
 """Coupled problems against the real tools: pose-graph optimisation of the g2o files of
-`benchmarks/datasets.py` by GTSAM's Levenberg–Marquardt, scipy's `least_squares` with a
-sparse Jacobian, and manifold_jax, all from the same documented initialisation
-(`mj.objectives.pose_graph_initialisation`), reporting each solver's final cost
-(½ Σ eᵀΩe, GTSAM's `graph.error`) and iterations.
+`benchmarks/datasets.py` and rotation averaging of its `rotations_{K}.npz`, by GTSAM's
+Levenberg–Marquardt, scipy's `least_squares` with a sparse Jacobian (pose graphs only)
+and `mj.minimise`, all from the same documented initialisation
+(`mj.objectives.pose_graph_initialisation`, resp. `chordal_initialisation`).
 
-    python benchmarks/datasets.py --sizes 1000          # the data, once
-    python benchmarks/coupled.py [--data DIR] [--only sphere_1000 grid_1000]
-    python benchmarks/coupled.py --quick                 # a 40-pose sphere, made here
+    python benchmarks/datasets.py --out benchmarks/data          # the data, once (seconds)
+    python benchmarks/coupled.py --quick                         # a 40-pose sphere and 200 rotations
+    python benchmarks/coupled.py --only sphere_1000 grid_1000    # names in --data
+    python benchmarks/coupled.py --only rotations_10000 --solvers gtsam mj
+    python benchmarks/coupled.py --readme                        # the table of all recorded rows
 
-NOT YET a timing benchmark: it checks that the solvers reach the same optimum (final
-costs agree to 1e-8 relative where they do). Timings, peak memory and the 10³ → 10⁴
-growth are to be added (see `MJ_SOLVER` below for the solver used).
-GTSAM is optional (`pip install gtsam`, the `bench` extra); without it that column
-is skipped.
+What is measured, per (dataset, solver), each in a FRESH Python subprocess (so that
+one solver's compilation cache or allocations do not reach another's):
+
+- `first`: the first call (for mj: tracing + XLA compilation + the solve; for scipy
+  the residual and Jacobian functions are jitted JAX functions, so its first call
+  compiles them too; GTSAM has nothing to compile);
+- `solve`: the best wall time of the following `--repeats` − 1 calls (the same
+  problem, the same start; for mj the compiled solve is reused from the cache);
+- `setup`: reading the file and the initialisation (first call, so with its compilation);
+- iterations (mj: accepted + rejected Newton steps `num_steps`; GTSAM: LM iterations;
+  scipy: function evaluations `nfev`), the final cost ½ Σ eᵀΩe evaluated by the SAME
+  function (`mj.objectives.pose_graph_cost` / `rotation_averaging_cost`, geodesic) at
+  each solver's answer, and its relative difference to GTSAM's;
+- peak memory: `resource.getrusage(RUSAGE_SELF).ru_maxrss` (the process's peak
+  resident set, KiB on Linux) at the end (`peak`) and just before the first solve
+  (`base`: Python, JAX, the data, the initialisation); `peak − base` is what the solve
+  itself added (an upper bound on it: compilation allocates too).
+
+Each row also records the load average (`os.getloadavg()`) at the start and end of its
+subprocess: the machine may be shared, and timings under load are inflated.
+
+Results are appended as JSON lines to `--results` (default benchmarks/data/coupled.jsonl,
+not tracked); `--readme` prints a markdown table from the latest row per (dataset,
+solver), with the growth 10³ → 10⁴ (time ratio) where both sizes are recorded.
+GTSAM is optional (`pip install gtsam`, the `bench` extra); without it that column is
+skipped.
 """
 
 import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
-import jax
-
-jax.config.update("jax_enable_x64", True)
-
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optimistix as optx  # noqa: E402
-import scipy.optimize  # noqa: E402
-import scipy.sparse  # noqa: E402
-
-import manifold_jax as mj  # noqa: E402
-from manifold_jax import g2o  # noqa: E402
-from manifold_jax.objectives import (  # noqa: E402
-    PoseGraph,
-    pose_graph_cost,
-    pose_graph_initialisation,
-    pose_graph_residuals,
-)
-
 DATA = Path(__file__).resolve().parent / "data"
-
-# -- the hook for the large-scale solver --------------------------------------------------
-# mj.Newton(hessian="auto"), the default, works with Hessian-vector products (truncated
-# CG) above a tangent dimension and forms the dense 6K × 6K Hessian below it. Set
-# MJ_SOLVER to force a path (mj.Newton(hessian="operator") or "dense") and MJ_MAX_POSES
-# to bound the sizes mj is run on.
-MJ_SOLVER = None  # None: mj.minimise's default, mj.Newton(hessian="auto")
-MJ_MAX_POSES = 10000
+HERE = Path(__file__).resolve().parent
 
 
-def solve_mj(start: mj.SE3, graph: PoseGraph) -> dict:
-    if graph.num_nodes > MJ_MAX_POSES:
-        return {"skipped": f"K = {graph.num_nodes} > MJ_MAX_POSES = {MJ_MAX_POSES}"}
-    sol = mj.minimise(pose_graph_cost, start, graph, solver=MJ_SOLVER, throw=False, compress=False)
+def _rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+# ------------------------------------------------------------------------------------------
+# The worker: one solver on one dataset, in its own process.
+# ------------------------------------------------------------------------------------------
+
+
+def _worker(solver: str, path: Path, repeats: int) -> dict:
+    load_start = _load()
+    t = time.perf_counter()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import manifold_jax as mj  # noqa: F401
+
+    imports = time.perf_counter() - t
+
+    t = time.perf_counter()
+    problem = _problem(path)
+    jax.block_until_ready(problem["start"])
+    setup = time.perf_counter() - t
+
+    runner = {"gtsam": _gtsam, "scipy": _scipy, "mj": _mj}[solver](problem)
+    if isinstance(runner, dict):  # skipped
+        return {"dataset": path.stem, "solver": solver, **runner, "load_start": load_start, "load_end": _load()}
+    base = _rss_mib()
+    times, out = [], None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = runner()
+        times.append(time.perf_counter() - t)
+    row = {
+        "dataset": path.stem,
+        "solver": solver,
+        "kind": problem["kind"],
+        "poses": problem["num_nodes"],
+        "edges": problem["num_edges"],
+        "initial_cost": float(problem["cost"](problem["start"])),
+        "cost": float(problem["cost"](out.pop("value"))),
+        **out,
+        "imports_s": imports,
+        "setup_s": setup,
+        "first_s": times[0],
+        "solve_s": min(times[1:]) if len(times) > 1 else None,
+        "times_s": times,
+        "rss_base_mib": base,
+        "rss_peak_mib": _rss_mib(),
+        "load_start": load_start,
+        "load_end": _load(),
+        "jax": jax.__version__,
+        "devices": str(jax.devices()),
+    }
+    del np
+    return row
+
+
+def _problem(path: Path) -> dict:
+    """The data, the initialisation, and the shared cost (a jitted function of the point)."""
+    import functools
+
+    import jax
+
+    from manifold_jax import g2o
+    from manifold_jax.objectives import (
+        chordal_initialisation,
+        pose_graph_cost,
+        pose_graph_initialisation,
+        rotation_averaging_cost,
+    )
+
+    if path.suffix == ".npz":
+        sys.path.insert(0, str(HERE))
+        import datasets
+
+        graph, _ = datasets.load_rotations(path)
+        start = chordal_initialisation(graph)
+        fn = functools.partial(rotation_averaging_cost, kind="geodesic")
+        cost = jax.jit(lambda y: fn(y, graph))
+        return {
+            "kind": "rotations",
+            "path": path,
+            "graph": graph,
+            "start": start,
+            "fn": fn,
+            "cost": cost,
+            "num_nodes": graph.num_nodes,
+            "num_edges": int(graph.i.shape[0]),
+        }
+    data = g2o.read(path)
+    graph = data.graph
+    start = pose_graph_initialisation(graph)
+    cost = jax.jit(lambda y: pose_graph_cost(y, graph))
     return {
-        "cost": float(pose_graph_cost(sol.value, graph)),
-        "iterations": int(sol.stats["num_steps"]),
-        "successful": bool(sol.result == optx.RESULTS.successful),
+        "kind": "poses",
+        "path": path,
+        "graph": graph,
+        "ids": data.ids,
+        "start": start,
+        "fn": pose_graph_cost,
+        "cost": cost,
+        "num_nodes": graph.num_nodes,
+        "num_edges": int(graph.i.shape[0]),
     }
 
 
-# -- GTSAM ----------------------------------------------------------------------------------
+# -- manifold_jax -----------------------------------------------------------------------------
+
+# mj.Newton(hessian="auto"), the default, works with Hessian-vector products (truncated
+# CG, manifold_jax/_steihaug.py) above a tangent dimension and forms the dense Hessian
+# below it. MJ_SOLVER forces a path (e.g. mj.Newton(hessian="operator")).
+MJ_SOLVER = None
 
 
-def solve_gtsam(path: Path, start: mj.SE3, ids: np.ndarray) -> dict:
+def _mj(problem: dict):
+    import jax
+    import optimistix as optx
+
+    import manifold_jax as mj
+
+    def run():
+        sol = mj.minimise(
+            problem["fn"], problem["start"], problem["graph"], solver=MJ_SOLVER, throw=False, compress=False
+        )
+        jax.block_until_ready(sol.value)
+        return {
+            "value": sol.value,
+            "iterations": int(sol.stats["num_steps"]),
+            "accepted": int(sol.stats["num_accepted_steps"]),
+            "grad_norm": float(sol.stats["grad_norm"]),
+            "min_eigenvalue": float(sol.stats["min_eigenvalue"]),
+            "successful": bool(sol.result == optx.RESULTS.successful),
+            "tangent_dim": int(mj.tangent_dim(problem["start"])) if hasattr(mj, "tangent_dim") else None,
+        }
+
+    return run
+
+
+# -- GTSAM --------------------------------------------------------------------------------------
+
+
+def _gtsam(problem: dict):
     try:
         import gtsam
     except ImportError:
         return {"skipped": "gtsam is not installed (pip install gtsam)"}
-    factors, _ = gtsam.readG2o(str(path), True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import manifold_jax as mj
+
+    start = problem["start"]
     initial = gtsam.Values()
-    wxyz, translation = np.asarray(start.rotation.wxyz), np.asarray(start.translation)
-    for key, q, t in zip(ids.tolist(), wxyz, translation):
-        initial.insert(key, gtsam.Pose3(gtsam.Rot3.Quaternion(*q), t))
-    # The gauge: a prior on the first pose at its initial value (zero error at any
-    # optimum aligned to it, so the final cost is the graph's own).
-    first = int(ids[0])
-    factors.add(gtsam.PriorFactorPose3(first, initial.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    if problem["kind"] == "rotations":
+        graph = problem["graph"]
+        factors = gtsam.NonlinearFactorGraph()
+        i, j = np.asarray(graph.i), np.asarray(graph.j)
+        wxyz, weights = np.asarray(graph.rotations.wxyz), np.asarray(graph.weights)
+        for a, b, q, w in zip(i.tolist(), j.tolist(), wxyz, weights.tolist()):
+            if w > 0:  # a zero weight contributes nothing (and is no valid precision)
+                noise = gtsam.noiseModel.Isotropic.Precision(3, w)
+                factors.add(gtsam.BetweenFactorRot3(a, b, gtsam.Rot3.Quaternion(*q), noise))
+        keys = list(range(graph.num_nodes))
+        for key, q in zip(keys, np.asarray(start.wxyz)):
+            initial.insert(key, gtsam.Rot3.Quaternion(*q))
+        prior = gtsam.PriorFactorRot3(0, initial.atRot3(0), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6))
+
+        def to_mj(values):
+            return mj.SO3(
+                jnp.asarray(np.stack([values.atRot3(k).toQuaternion().coeffs() for k in keys])[:, [3, 0, 1, 2]])
+            )
+    else:
+        factors, _ = gtsam.readG2o(str(problem["path"]), True)
+        keys = problem["ids"].tolist()
+        for key, q, t in zip(keys, np.asarray(start.rotation.wxyz), np.asarray(start.translation)):
+            initial.insert(key, gtsam.Pose3(gtsam.Rot3.Quaternion(*q), t))
+        # The gauge: a prior on the first pose at its initial value.
+        prior = gtsam.PriorFactorPose3(keys[0], initial.atPose3(keys[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6))
+
+        def to_mj(values):
+            poses = [values.atPose3(k) for k in keys]
+            wxyz = np.stack([p.rotation().toQuaternion().coeffs() for p in poses])[:, [3, 0, 1, 2]]
+            return mj.SE3(mj.SO3(jnp.asarray(wxyz)), jnp.asarray(np.stack([p.translation() for p in poses])))
+
+    gtsam_initial_error = float(factors.error(initial))
+    factors.add(prior)
     parameters = gtsam.LevenbergMarquardtParams()
     parameters.setRelativeErrorTol(1e-12)
     parameters.setAbsoluteErrorTol(1e-12)
     parameters.setMaxIterations(200)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(factors, initial, parameters)
-    result = optimizer.optimize()
-    return {"cost": float(factors.error(result)), "iterations": int(optimizer.iterations())}
+
+    def run():
+        optimizer = gtsam.LevenbergMarquardtOptimizer(factors, initial, parameters)
+        result = optimizer.optimize()
+        return {
+            "value": to_mj(result),
+            "iterations": int(optimizer.iterations()),
+            "gtsam_error": float(factors.error(result) - prior.error(result)),
+            "gtsam_initial_error": gtsam_initial_error,
+        }
+
+    return run
 
 
-# -- scipy least_squares with a sparse Jacobian ---------------------------------------------
+# -- scipy least_squares with a sparse Jacobian -------------------------------------------------
 
 
-def solve_scipy(start: mj.SE3, graph: PoseGraph) -> dict:
-    """Variables: the product chart at the start, x = (ξ_k), poses = start.retract(x);
-    each edge's 6 residuals depend on its two endpoints' 12 variables only, so the
-    Jacobian is assembled from per-edge 6 × 12 blocks (jax.jacfwd, vmapped)."""
+def _scipy(problem: dict):
+    if problem["kind"] != "poses":
+        return {"skipped": "scipy is run on the pose graphs only"}
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import scipy.optimize
+    import scipy.sparse
+
+    import manifold_jax as mj
+    from manifold_jax.objectives import PoseGraph, pose_graph_residuals
+
+    start, graph = problem["start"], problem["graph"]
     k, m = graph.num_nodes, graph.i.shape[0]
     i, j = np.asarray(graph.i), np.asarray(graph.j)
 
+    # Variables: the product chart at the start, x = (ξ_k), poses = start.retract(x); each
+    # edge's 6 residuals depend on its two endpoints' 12 variables only, so the Jacobian
+    # is assembled from per-edge 6 × 12 blocks (jax.jacfwd, vmapped).
     @jax.jit
     def residuals(x):
         return pose_graph_residuals(start.retract(x.reshape(k, 6)), graph).ravel()
@@ -105,8 +294,7 @@ def solve_scipy(start: mj.SE3, graph: PoseGraph) -> dict:
             mj.SO3(jnp.stack([pose_i.rotation.wxyz, pose_j.rotation.wxyz])),
             jnp.stack([pose_i.translation, pose_j.translation]),
         )
-        moved = poses.retract(jnp.stack([x_i, x_j]))
-        return pose_graph_residuals(moved, single)[0]
+        return pose_graph_residuals(poses.retract(jnp.stack([x_i, x_j])), single)[0]
 
     @jax.jit
     def blocks(x):
@@ -138,61 +326,182 @@ def solve_scipy(start: mj.SE3, graph: PoseGraph) -> dict:
         values = np.concatenate([np.asarray(d_i), np.asarray(d_j)], axis=2)
         return scipy.sparse.csr_matrix((values.ravel(), (rows.ravel(), columns.ravel())), shape=(6 * m, 6 * k))
 
-    result = scipy.optimize.least_squares(
-        lambda x: np.asarray(residuals(jnp.asarray(x))),
-        np.zeros(6 * k),
-        jac=jacobian,
-        method="trf",
-        tr_solver="lsmr",
-        x_scale="jac",
-        ftol=1e-12,
-        xtol=1e-12,
-        gtol=1e-10,
-    )
-    return {"cost": float(result.cost), "iterations": int(result.nfev), "result": result.message}
+    def run():
+        result = scipy.optimize.least_squares(
+            lambda x: np.asarray(residuals(jnp.asarray(x))),
+            np.zeros(6 * k),
+            jac=jacobian,
+            method="trf",
+            tr_solver="lsmr",
+            x_scale="jac",
+            ftol=1e-12,
+            xtol=1e-12,
+            gtol=1e-10,
+        )
+        return {
+            "value": start.retract(jnp.asarray(result.x).reshape(k, 6)),
+            "iterations": int(result.nfev),
+            "njev": int(result.njev),
+            "message": result.message,
+        }
+
+    return run
 
 
-# -- driver -----------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------
+# The driver: one subprocess per (dataset, solver), rows appended to the results file.
+# ------------------------------------------------------------------------------------------
 
 
-def run(path: Path, solvers: list[str]) -> dict:
-    data = g2o.read(path)
-    start = pose_graph_initialisation(data.graph)
-    row = {"dataset": path.stem, "poses": data.graph.num_nodes, "edges": int(data.graph.i.shape[0])}
-    row["initial_cost"] = float(pose_graph_cost(start, data.graph))
-    if "gtsam" in solvers:
-        row["gtsam"] = solve_gtsam(path, start, data.ids)
-    if "scipy" in solvers:
-        row["scipy"] = solve_scipy(start, data.graph)
-    if "mj" in solvers:
-        row["mj"] = solve_mj(start, data.graph)
-    costs = {name: row[name]["cost"] for name in solvers if "cost" in row.get(name, {})}
-    if costs:
-        best = min(costs.values())
-        row["relative_to_best"] = {name: (cost - best) / best for name, cost in costs.items()}
-    return row
+def _git_head() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=HERE, capture_output=True, text=True
+        )
+        return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except OSError:
+        return "unknown"
+
+
+def _spawn(solver: str, path: Path, repeats: int, timeout: float) -> dict:
+    command = [sys.executable, __file__, "--worker", solver, str(path), "--repeats", str(repeats)]
+    load_start = _load()
+    t = time.perf_counter()
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {
+            "dataset": path.stem,
+            "solver": solver,
+            "error": f"timed out after {timeout:.0f} s",
+            "load_start": load_start,
+            "load_end": _load(),
+        }
+    wall = time.perf_counter() - t
+    for line in done.stdout.splitlines():
+        if line.startswith("RESULT "):
+            row = json.loads(line[len("RESULT ") :])
+            row["process_s"] = wall
+            return row
+    return {
+        "dataset": path.stem,
+        "solver": solver,
+        "error": done.stderr[-2000:],
+        "load_start": load_start,
+        "load_end": _load(),
+    }
+
+
+def _agreement(rows: list[dict]) -> None:
+    """Relative cost difference to GTSAM's on the same dataset, in place."""
+    reference = {r["dataset"]: r["cost"] for r in rows if r.get("solver") == "gtsam" and "cost" in r}
+    for r in rows:
+        if "cost" in r and r["dataset"] in reference:
+            r["relative_to_gtsam"] = (r["cost"] - reference[r["dataset"]]) / reference[r["dataset"]]
+
+
+def _latest(path: Path) -> list[dict]:
+    rows = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                rows[(r.get("dataset"), r.get("solver"))] = r
+    return list(rows.values())
+
+
+def _fmt(x, spec=".2f") -> str:
+    return "–" if x is None else format(x, spec)
+
+
+def readme_table(rows: list[dict]) -> str:
+    _agreement(rows)
+    order = {"gtsam": 0, "scipy": 1, "mj": 2}
+    family = lambda name: name.rsplit("_", 1)[0]
+    size = lambda name: int(name.rsplit("_", 1)[1]) if name.rsplit("_", 1)[-1].isdigit() else 0
+    by_key = {(r["dataset"], r["solver"]): r for r in rows}
+    lines = [
+        "| dataset | poses / edges | solver | first call (s) | solve (s) | iterations | final cost "
+        "| rel. to GTSAM | peak RSS (MiB) | solve's RSS (MiB) | growth 10³→10⁴ | load (start→end) | commit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: (family(r["dataset"]), size(r["dataset"]), order.get(r["solver"], 9))):
+        if "error" in r or "skipped" in r:
+            lines.append(
+                f"| {r['dataset']} | | {r['solver']} | {r.get('error', r.get('skipped', ''))[:60]} | | | | | | | | | |"
+            )
+            continue
+        solve = r["solve_s"] if r["solve_s"] is not None else r["first_s"]
+        growth = "–"
+        if size(r["dataset"]) == 10000:
+            small = by_key.get((f"{family(r['dataset'])}_1000", r["solver"]))
+            if small and "first_s" in small:
+                small_solve = small["solve_s"] if small["solve_s"] is not None else small["first_s"]
+                growth = f"{solve / small_solve:.1f}×"
+        load = f"{r['load_start'][0]:.1f}→{r['load_end'][0]:.1f}"
+        lines.append(
+            f"| {r['dataset']} | {r['poses']} / {r['edges']} | {r['solver']} | {_fmt(r['first_s'])} | "
+            f"{_fmt(r['solve_s'])} | {r['iterations']} | {r['cost']:.10g} | {_fmt(r.get('relative_to_gtsam'), '.1e')} | "
+            f"{r['rss_peak_mib']:.0f} | {r['rss_peak_mib'] - r['rss_base_mib']:.0f} | {growth} | {load} | "
+            f"{r.get('commit', '')} |"
+        )
+    return "\n".join(lines)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DATA)
-    parser.add_argument("--only", nargs="+", default=["sphere_1000", "grid_1000"])
+    parser.add_argument("--only", nargs="+", default=["sphere_1000", "grid_1000", "rotations_10000"])
     parser.add_argument("--solvers", nargs="+", default=["gtsam", "scipy", "mj"], choices=["gtsam", "scipy", "mj"])
-    parser.add_argument("--quick", action="store_true", help="a 40-pose sphere written to a temporary directory")
+    parser.add_argument("--repeats", type=int, default=2, help="calls per solver (the first compiles)")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per (dataset, solver) subprocess")
+    parser.add_argument("--results", type=Path, default=DATA / "coupled.jsonl")
+    parser.add_argument("--quick", action="store_true", help="a 40-pose sphere and 200 rotations, made here")
+    parser.add_argument("--readme", action="store_true", help="print the markdown table of the recorded rows")
+    parser.add_argument("--worker", nargs=2, metavar=("SOLVER", "PATH"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+
+    if args.worker:
+        row = _worker(args.worker[0], Path(args.worker[1]), args.repeats)
+        print("RESULT " + json.dumps(row, default=str), flush=True)
+        return
+    if args.readme:
+        print(readme_table(_latest(args.results)))
+        return
+
     if args.quick:
+        sys.path.insert(0, str(HERE))
         import datasets
 
         directory = Path(tempfile.mkdtemp())
-        paths = [datasets.sphere(directory, 5, 8, seed=0)]
+        paths = [datasets.sphere(directory, 5, 8, seed=0), datasets.rotations(directory, 200, seed=0)]
+        results = directory / "coupled.jsonl"
     else:
-        paths = [args.data / f"{name}.g2o" for name in args.only]
+        paths = [args.data / (name if "." in name else f"{name}{'.npz' if 'rotations' in name else '.g2o'}")
+                 for name in args.only]  # fmt: skip
         missing = [str(p) for p in paths if not p.exists()]
         if missing:
             raise SystemExit(f"missing {missing}: run python benchmarks/datasets.py first")
+        results = args.results
+    results.parent.mkdir(parents=True, exist_ok=True)
+    commit = _git_head()
+    print(f"# commit {commit}, load average at start {_load()}, {os.cpu_count()} CPUs", flush=True)
+    rows = []
     for path in paths:
-        row = run(path, args.solvers)
-        print(row)
+        for solver in args.solvers:
+            row = _spawn(solver, path, args.repeats, args.timeout)
+            row["commit"] = commit
+            rows.append(row)
+            with results.open("a") as f:
+                f.write(json.dumps(row, default=str) + "\n")
+            _agreement(rows)
+            brief = {k: row.get(k) for k in ("dataset", "solver", "first_s", "solve_s", "iterations", "cost",
+                                             "relative_to_gtsam", "rss_peak_mib", "load_start", "load_end",
+                                             "error", "skipped")}  # fmt: skip
+            print(json.dumps({k: v for k, v in brief.items() if v is not None}), flush=True)
+    print(f"# load average at end {_load()}", flush=True)
+    print(readme_table(rows))
 
 
 if __name__ == "__main__":
