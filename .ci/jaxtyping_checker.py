@@ -86,8 +86,17 @@ def main(argv: list[str]) -> int:
     # deselected tests stay deselected.
     tests = argv if any(not arg.startswith("-") for arg in argv) else [*_TESTS, *argv]
     args = [*tests, *(f"--deselect={test}" for test in _DESELECT)]
+    # In this process (no xdist workers): the import hook and the path above are its own.
     return pytest.main(
-        ["-q", "-p", "no:cacheprovider", "--jaxtyping-packages=manifold_jax,jaxtyping_checker.typechecker", *args],
+        [
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "-n",
+            "0",
+            "--jaxtyping-packages=manifold_jax,jaxtyping_checker.typechecker",
+            *args,
+        ],
     )
 
 

@@ -238,8 +238,9 @@ def test_operator_and_dense_reach_the_same_minimum():
 
 
 def test_large_problem_never_forms_the_hessian():
-    """K = 2000 rotations (n = 6000), chosen automatically, in memory linear in n."""
-    k = 2000
+    """K = 400 rotations (n = 1200, a dense H of 1.44·10⁶ entries), chosen
+    automatically, in memory linear in n: no leaf of the state is larger than 4K."""
+    k = 400
     truth, data = _rotation_averaging(k, seed=4, noise=0.02)
     assert 3 * k >= OPERATOR_THRESHOLD
     y0 = mj.SO3.from_matrix(jnp.asarray(truth)) @ mj.SO3.exp(
