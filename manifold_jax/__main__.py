@@ -123,10 +123,11 @@ def _compiled_solve(chunk: int, dtype, max_steps: int, x64: bool):
             stats["min_eigenvalue"],
         )
 
-    shapes = WahbaData(
-        u=jax.ShapeDtypeStruct((chunk, 3, 3), dtype),
-        v=jax.ShapeDtypeStruct((chunk, 3, 3), dtype),
-        offset=jax.ShapeDtypeStruct((chunk,), dtype),
+    # The shapes of a chunk, without making one.
+    shapes = jax.eval_shape(
+        lambda: WahbaData(
+            u=jnp.zeros((chunk, 3, 3), dtype), v=jnp.zeros((chunk, 3, 3), dtype), offset=jnp.zeros((chunk,), dtype)
+        )
     )
     return jax.jit(solve).lower(shapes).compile(), enumeration
 
@@ -146,16 +147,16 @@ def _solve_wahba(
     `grad_norm` and `min_eigenvalue` (from `sol.stats`), and the timings
     `compile_seconds`, `solve_seconds`.
     """
-    num_fits = len(data.offset)
+    num_fits = np.shape(data.offset)[0]
     chunk = max(1, min(chunk_size, num_fits))
     num_chunks = -(-num_fits // chunk)
     as_device = lambda d: jax.tree.map(lambda x: jnp.asarray(x, dtype=dtype), d)
     start = time.perf_counter()
-    compiled, enumeration = _compiled_solve(chunk, jnp.dtype(dtype), max_steps, jax.config.jax_enable_x64)
+    compiled, enumeration = _compiled_solve(chunk, jnp.dtype(dtype), max_steps, jax.config.read("jax_enable_x64"))
     compile_seconds = time.perf_counter() - start
 
-    fastest = np.inf
-    for _ in range(repeats):
+    fastest, outputs = np.inf, []
+    for _ in range(max(repeats, 1)):
         bar = _Progress(num_chunks, num_fits, enabled=progress)
         outputs = []
         start = time.perf_counter()
@@ -274,7 +275,7 @@ def _load_problems(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None
                 if name == "weights":
                     continue
                 raise _InputError(f"{path} has no array '{name}' (it holds: {', '.join(present) or 'nothing'})")
-            _check_declared_size(path, archive.zip, name)
+            _check_declared_size(path, archive.zip, name)  # pyright: ignore[reportArgumentType]  # open: not None
             try:
                 arrays[name] = archive[name]
             except MemoryError:
@@ -327,7 +328,7 @@ class _AtomicOutput:
 
     def write(self, arrays: dict) -> None:
         try:
-            with os.fdopen(self.fd, "wb") as file:
+            with os.fdopen(self.fd, "wb") as file:  # pyright: ignore[reportArgumentType, reportCallIssue]  # set by __init__
                 self.fd = None
                 _save(file, arrays)
                 file.flush()
@@ -335,8 +336,9 @@ class _AtomicOutput:
             # mkstemp makes the file private (0600); give it what open() would have.
             umask = os.umask(0)
             os.umask(umask)
-            os.chmod(self.temporary, 0o666 & ~umask)
-            os.replace(self.temporary, self.path)
+            temporary = str(self.temporary)  # set by __init__
+            os.chmod(temporary, 0o666 & ~umask)
+            os.replace(temporary, self.path)
         except OSError as error:
             raise _InputError(f"cannot write {self.path} ({error.strerror or error}); it was left as it was") from None
         self.temporary = None
@@ -497,7 +499,7 @@ def _demo(options) -> int:
     solved = _solve_wahba(
         data, jnp.dtype(options.dtype), max_steps=options.max_steps, chunk_size=options.n, progress=False, repeats=3
     )
-    angle = _angle(solved["matrix"].astype(np.float64), oracle)
+    angle = _angle(solved["matrix"].astype(np.float64), np.asarray(oracle))
     # Wahba's other critical points are half-turns away from the minimum; these bounds
     # sit well above each precision's solver accuracy and far below that.
     tolerance = 1e-6 if options.dtype == "float64" else 1e-3
@@ -671,6 +673,7 @@ def _enable_compile_cache(options) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (argparse's own errors, and
     `--help`, exit through `SystemExit` with 2 and 0)."""
+    options = None
     try:
         options = _parser().parse_args(argv)
         if options.dtype == "float64":
@@ -679,7 +682,8 @@ def main(argv: list[str] | None = None) -> int:
         _enable_compile_cache(options)
         return options.run(options)
     except _InputError as error:
-        print(f"{_PROGRAM} {options.command}: error: {error}", file=sys.stderr)
+        command = "" if options is None else f" {options.command}"
+        print(f"{_PROGRAM}{command}: error: {error}", file=sys.stderr)
         return 2
     except MemoryError:
         print(f"{_PROGRAM}: error: out of memory (try a smaller --chunk-size, or fewer rows)", file=sys.stderr)
