@@ -238,6 +238,23 @@ def rotation_averaging_cost(
     >>> start = mj.objectives.chordal_initialisation(graph)
     >>> sol = mj.minimise(mj.objectives.rotation_averaging_cost, start, graph)
     ```
+
+    **Several devices.** The cost sums over edges, so a graph too large for one device
+    shards by its edges: place the graph's arrays with
+    `jax.device_put(graph, NamedSharding(Mesh(jax.devices(), ("edges",)),
+    PartitionSpec("edges")))`, keep the start replicated, and solve under
+    `jax.jit(lambda g: mj.minimise(cost, start, g, throw=False))`. XLA's SPMD
+    partitioner then has each device evaluate its own edges and sum their
+    contributions to the vertices with one all-reduce per evaluation (the value and
+    gradient, each Hessian-vector product); the vertex-sized work (CG, the step) is
+    replicated. The answer equals the single-device one to rounding
+    (tests/test_sharded_edges.py). The number of edges must divide by the number of
+    devices (`jax.device_put` refuses an uneven split): pad with edges of weight zero
+    (any i ≠ j), which change neither the cost nor its derivatives. On several hosts,
+    after `jax.distributed.initialize()`, build the same global arrays from each
+    process's edges with `jax.make_array_from_process_local_data(sharding, local_edges)`
+    and call the jitted solve on every process; the answer is replicated on every device
+    (the tests simulate several devices on one host; several hosts are untested here).
     """
     return robust_cost(loss, _rotation_residuals(rotations, graph, kind))
 
@@ -328,6 +345,14 @@ def pose_graph_cost(poses: SE3, graph: PoseGraph) -> Float[Scalar, ""]:
     >>> start = mj.objectives.pose_graph_initialisation(data.graph)
     >>> sol = mj.minimise(mj.objectives.pose_graph_cost, start, data.graph)
     ```
+
+    **Several devices.** As for `rotation_averaging_cost`: shard the graph's arrays
+    (`i`, `j`, `measurements`, `information`) over a `("edges",)` mesh and solve under
+    `jax.jit`; each device evaluates its edges and one all-reduce per evaluation
+    combines them (tests/test_sharded_edges.py checks the cost, its gradient and a
+    Hessian-vector product sharded; the whole sharded solve is tested on rotations). Pad to a multiple of the device count with edges of zero
+    information (any i ≠ j). Several hosts: `jax.distributed.initialize()`, then global
+    arrays from `jax.make_array_from_process_local_data`, as there.
     """
     error = _pose_errors(poses, graph)
     return 0.5 * jnp.sum(error * jnp.einsum("mab,mb->ma", graph.information, error))
