@@ -13,9 +13,9 @@ sequence of surrogates ρ_μ instead, each warm-started from the last: the first
 to least squares that any start works, the last the loss itself.
 
 - GNC-GM: ρ_μ(s) = μc̄² s / (μc̄² + s), i.e. `GemanMcClure(√μ·a)`; quadratic as
-  μ → ∞, the loss at μ = 1; μ₀ = 2 s_max / c̄², then μ ← μ / 1.4 until μ = 1.
+  μ → ∞, the loss at μ = 1; μ₀ = 2 s_max / c̄², then μ ← μ / `MU_FACTOR` until μ = 1.
 - GNC-TLS: the surrogate of `losses._TruncatedQuadraticSurrogate`; convex as μ → 0,
-  the truncated quadratic as μ → ∞; μ₀ = c̄² / (2 s_max − c̄²), then μ ← 1.4 μ until
+  the truncated quadratic as μ → ∞; μ₀ = c̄² / (2 s_max − c̄²), then μ ← `MU_FACTOR`·μ until
   no residual lies in the transition band (the paper's weights are then all 0 or 1).
 
 s_max is the largest squared block norm at the least-squares solution (the paper's
@@ -52,9 +52,13 @@ from .losses import (
     squared_norms,
 )
 
-# The paper's defaults (and GTSAM's `GncParams`): the factor of μ per stage, and the
-# most stages.
-MU_FACTOR = 1.4
+# The factor of μ per stage: 2, where the paper and GTSAM's `GncParams` use 1.4. Under
+# vmap the stages run until the slowest problem's last one, so their number is the cost;
+# on Wahba fits with 20 % and 50 % outliers (GNC-GM and GNC-TLS, a = 0.1) 2 recovered the
+# same fits as 1.4 in half the stages and two thirds to four fifths of the solver steps
+# (benchmarks/NOTES.md, "GNC schedule").
+MU_FACTOR = 2.0
+# The most stages (the paper's and GTSAM's default).
 MAX_STAGES = 100
 # GTSAM's floor on the TLS μ₀: a residual far beyond the threshold gives μ₀ → 0, where
 # the surrogate is flat.
