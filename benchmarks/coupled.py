@@ -91,6 +91,9 @@ def _worker(solver: str, path: Path, repeats: int) -> dict:
         t = time.perf_counter()
         out = runner()
         times.append(time.perf_counter() - t)
+        # What is known so far, for a parent that times this process out.
+        partial = {"dataset": path.stem, "solver": solver, "times_s": times, "iterations": out.get("iterations")}
+        print("PARTIAL " + json.dumps(partial), flush=True)
     row = {
         "dataset": path.stem,
         "solver": solver,
@@ -370,11 +373,14 @@ def _spawn(solver: str, path: Path, repeats: int, timeout: float) -> dict:
     t = time.perf_counter()
     try:
         done = subprocess.run(command, capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired:
+    except subprocess.TimeoutExpired as e:
+        stdout = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+        partial = [json.loads(x[len("PARTIAL ") :]) for x in stdout.splitlines() if x.startswith("PARTIAL ")]
         return {
             "dataset": path.stem,
             "solver": solver,
-            "error": f"timed out after {timeout:.0f} s",
+            "error": f"timed out after {timeout:.0f} s"
+            + (f" (calls done: {partial[-1]['times_s']} s)" if partial else " (no call finished)"),
             "load_start": load_start,
             "load_end": _load(),
         }
@@ -429,7 +435,7 @@ def readme_table(rows: list[dict]) -> str:
     for r in sorted(rows, key=lambda r: (family(r["dataset"]), size(r["dataset"]), order.get(r["solver"], 9))):
         if "error" in r or "skipped" in r:
             lines.append(
-                f"| {r['dataset']} | | {r['solver']} | {r.get('error', r.get('skipped', ''))[:60]} | | | | | | | | | |"
+                f"| {r['dataset']} | | {r['solver']} | {r.get('error', r.get('skipped', ''))[:100]} | | | | | | | | | |"
             )
             continue
         solve = r["solve_s"] if r["solve_s"] is not None else r["first_s"]
