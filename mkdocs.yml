@@ -81,6 +81,7 @@ nav:
       - 03 Euler angles vs charts: notebooks/03_euler_vs_charts.ipynb
       - 04 Related manifolds: notebooks/04_related_manifolds.ipynb
       - 05 Batch and differentiate: notebooks/05_batch_and_differentiate.ipynb
+      - 06 A pose graph from a g2o file: notebooks/06_pose_graph.ipynb
   - API reference:
       - Overview: api.md
       - Solving: api-solving.md

@@ -37,6 +37,7 @@ PLOTTING = {
     "03_euler_vs_charts",
     "04_related_manifolds",
     "05_batch_and_differentiate",
+    "06_pose_graph",
 }
 
 
@@ -57,8 +58,8 @@ def this_interpreter_kernel(tmp_path, monkeypatch):
     return KERNEL_NAME
 
 
-def test_there_are_five_notebooks():
-    assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05"]
+def test_there_are_six_notebooks():
+    assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05", "06"]
     sources = sorted(NOTEBOOK_DIR.glob("[0-9][0-9]_*.py"))
     assert [p.stem for p in sources] == [p.stem for p in NOTEBOOKS], "every notebook is a .py/.ipynb pair"
 
