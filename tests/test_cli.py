@@ -329,7 +329,10 @@ def test_sigint_during_the_write(tmp_path):
             file.write(b"PK half an archive")
             file.flush()
             open({str(marker)!r}, "w").close()
-            time.sleep(120)
+            # Short sleeps: SIGINT may be delivered to one of XLA's threads, and then
+            # the main thread sees it only between two sleeps, not within one.
+            for _ in range(1200):
+                time.sleep(0.1)
 
         cli._save = slow
         sys.exit(cli.main(["fit-rotations", {str(tmp_path / "in.npz")!r}, "-o", {str(tmp_path / "out.npz")!r}]))
