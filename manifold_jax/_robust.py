@@ -65,8 +65,9 @@ MAX_STAGES = 100
 TLS_MIN_MU = 1e-6
 # The solver's rtol and atol in the stages before the final solve, which only choose
 # the basin that the final solve (at the solver's own tolerance) converges in. Measured
-# on 300 Wahba fits (20 pairs, 20 % and 50 % outliers, GemanMcClure(0.1), from the
-# identity): the same fits recovered as with the default tolerance, with 4× fewer
+# with the earlier μ factor 1.4 on 300 Wahba fits (20 pairs, 20 % and 50 % outliers,
+# GemanMcClure(0.1), from the identity): the same fits recovered as with the default
+# tolerance, with 4× fewer
 # solver steps.
 STAGE_TOLERANCE = 1e-3
 
