@@ -40,6 +40,7 @@ from optimistix.internal import implicit_jvp
 
 from ._chart import pullback
 from ._manifold import local, retract, tangent_dim, tangent_dtype
+from ._misc import usable_scale
 from .losses import robust_cost
 
 
@@ -65,7 +66,7 @@ class NormalisedCG(lx.AbstractLinearSolver):
     def compute(self, state, vector, options):
         leaves = jax.tree.leaves(vector)
         scale = jnp.max(jnp.stack([jnp.max(jnp.abs(x), initial=0.0) for x in leaves])) if leaves else 1.0
-        scale = jax.lax.stop_gradient(jnp.where((scale > 0) & jnp.isfinite(scale), scale, 1))
+        scale = jax.lax.stop_gradient(usable_scale(scale))
         solution, result, stats = self._cg().compute(state, jax.tree.map(lambda x: x / scale, vector), options)
         return jax.tree.map(lambda x: x * scale, solution), result, stats
 

@@ -7,6 +7,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
 
+def safe_sqrt(x: ArrayLike) -> Array:
+    """√x where x > 0, else 0, with derivative 0 rather than inf or NaN there (√ has an
+    infinite derivative at 0, and a NaN in the untaken branch of a `jnp.where` still
+    poisons its derivative: the "double where" of `safe_divide`)."""
+    x = jnp.asarray(x)
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1)), 0)
+
+
 def safe_norm(x: Float[Array, "*batch n"], axis: int = -1) -> Float[Array, "*batch"]:
     """|x|, with derivative 0 rather than NaN at x = 0 (where |x| is not differentiable):
     differentiating through the solver's iterations meets zero steps and gradients.
@@ -15,29 +24,34 @@ def safe_norm(x: Float[Array, "*batch n"], axis: int = -1) -> Float[Array, "*bat
     overflow beyond about 1e154 in float64 and 1e19 in float32. `scaled_norm` takes
     any magnitude, at the price of a maximum and a division (measurable in the solver's
     step, which is why it is not the default)."""
-    squared = jnp.sum(x**2, axis=axis)
-    positive = squared > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1)), 0)
+    return safe_sqrt(jnp.sum(x**2, axis=axis))
 
 
 def scaled_norm(x: Float[Array, "*batch n"], axis: int = -1) -> Float[Array, "*batch"]:
     """`safe_norm` for entries of any finite magnitude: divided by the largest before
     they are squared, so that gradients on the scale of 1e200 (or 1e-200) neither
     overflow nor underflow."""
-    largest = jax.lax.stop_gradient(jnp.max(jnp.abs(x), axis=axis, keepdims=True, initial=0.0))
-    largest = jnp.where((largest > 0) & jnp.isfinite(largest), largest, 1)
+    largest = usable_scale(jax.lax.stop_gradient(jnp.max(jnp.abs(x), axis=axis, keepdims=True, initial=0.0)))
     return safe_norm(x / largest, axis) * jnp.squeeze(largest, axis)
 
 
-def safe_divide(numerator: ArrayLike, denominator: ArrayLike) -> Array:
-    """numerator / denominator where the denominator is positive, else 0.
+def safe_divide(numerator: ArrayLike, denominator: ArrayLike, where: ArrayLike | None = None) -> Array:
+    """numerator / denominator where `where` holds (default: where the denominator is
+    positive), else 0.
 
     The "double where": the untaken branch divides by 1, so neither the value nor the
     derivative of the discarded quotient can be inf or NaN (a NaN in the untaken
     branch of a `jnp.where` still poisons its derivative)."""
     denominator = jnp.asarray(denominator)
-    positive = denominator > 0
-    return jnp.where(positive, numerator / jnp.where(positive, denominator, 1), 0)
+    divide = denominator > 0 if where is None else where
+    return jnp.where(divide, numerator / jnp.where(divide, denominator, 1), 0)
+
+
+def usable_scale(scale: ArrayLike) -> Array:
+    """`scale` where it is positive and finite, else 1: a divisor that normalises a
+    quantity by its size and leaves zero, inf and NaN quantities as they are."""
+    scale = jnp.asarray(scale)
+    return jnp.where((scale > 0) & jnp.isfinite(scale), scale, 1)
 
 
 def tree_where(pred, on_true: PyTree, on_false: PyTree) -> PyTree:

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import PyTree
 
+from ._misc import safe_divide
 from .losses import (
     AbstractLoss,
     GemanMcClure,
@@ -147,7 +148,7 @@ def _graduated_start(fn, solver, loss, y0, args, *, options, max_steps, adjoint)
     else:
         c2 = jnp.asarray(loss.threshold, s_max.dtype) ** 2
         excess = 2 * s_max - c2
-        mu = jnp.maximum(c2 / jnp.where(excess > 0, excess, 1), TLS_MIN_MU)
+        mu = jnp.maximum(safe_divide(c2, excess), TLS_MIN_MU)  # (unused when done: no stage runs)
         surrogate = lambda mu_: _TruncatedQuadraticSurrogate(loss.threshold, mu_)  # noqa: E731
         done = excess <= 0
 

@@ -39,7 +39,7 @@ from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
 from ._eigh import symmetric_eigh
 from ._manifold import retract, step_limit, tangent_dim, tangent_dtype
-from ._misc import safe_divide, safe_norm, scaled_norm, tree_where
+from ._misc import safe_divide, safe_norm, scaled_norm, tree_where, usable_scale
 from ._steihaug import (
     BlockPreconditioner,
     block_diagonal,
@@ -204,7 +204,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         ratio = jnp.where(state.predicted_decrease > 0, ratio, -jnp.inf)
         # One scale for both gradients, so that the comparison survives any magnitude.
         scale = jnp.maximum(jnp.max(jnp.abs(grad_eval), initial=0.0), jnp.max(jnp.abs(state.grad), initial=0.0))
-        scale = jnp.where((scale > 0) & jnp.isfinite(scale), scale, 1)
+        scale = usable_scale(scale)
         gradient_shrank = safe_norm(grad_eval / scale) < safe_norm(state.grad / scale)
         trapezoid_decrease = -0.5 * (state.grad + grad_eval) @ state.proposed
         newton_worked = state.proposed_is_newton & gradient_shrank & (trapezoid_decrease >= 0)

@@ -50,7 +50,7 @@ from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar, ScalarLike
 
 from ._chart import chart_origin, pullback
 from ._manifold import _leaf_size, _leaves, is_point
-from ._misc import safe_divide, safe_norm
+from ._misc import safe_divide, safe_norm, usable_scale
 
 # Rounds of random-sign probes for the diagonal blocks (b products each).
 _PROBE_ROUNDS = 2
@@ -148,8 +148,7 @@ class BlockPreconditioner(eqx.Module):
 
     @classmethod
     def from_blocks(cls, index: np.ndarray, blocks: Float[Array, "K b b"]) -> "BlockPreconditioner":
-        largest = jnp.max(jnp.abs(blocks), initial=0.0)
-        largest = jnp.where((largest > 0) & jnp.isfinite(largest), largest, 1)
+        largest = usable_scale(jnp.max(jnp.abs(blocks), initial=0.0))
         # Padding (blocks narrower than b) gets the largest curvature: its entries of r
         # are zero anyway, and the padded blocks keep full rank.
         valid = index >= 0
@@ -277,7 +276,7 @@ def steihaug(
     # Everything below is in units of |g| (the CG quantities are linear in g): the
     # products and the residual test are then free of the scale of f.
     g_norm = safe_norm(grad)
-    g_scale = jnp.where((g_norm > 0) & jnp.isfinite(g_norm), g_norm, 1)
+    g_scale = usable_scale(g_norm)
     g = grad / g_scale
     radius = radius / g_scale  # p is found for ĝ = g/|g| and scaled back at the end
     z0 = precondition(g)

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Scalar
 
 from ._eigh import symmetric_eigh
-from ._misc import safe_divide, safe_norm
+from ._misc import safe_divide, safe_norm, safe_sqrt, usable_scale
 
 # Newton iterations on the secular equation 1 − 1/|p(σ)| = 0 (in units of the radius).
 # Started from a lower bound on σ they converge monotonically and quadratically;
@@ -72,7 +72,7 @@ def model_spectrum(grad: Float[Array, " n"], hessian: Float[Array, "n n"], lengt
     n = grad.shape[0]
     eps = jnp.finfo(grad.dtype).eps
     largest = jnp.max(jnp.abs(hessian), initial=0.0)
-    scale = jnp.where((largest > 0) & jnp.isfinite(largest), largest, 1).astype(grad.dtype)
+    scale = usable_scale(largest).astype(grad.dtype)
     eigenvalues, eigenvectors = symmetric_eigh(hessian / scale)
     flat = jnp.abs(eigenvalues) <= _FLAT_CURVATURE * n * eps * jnp.max(jnp.abs(eigenvalues), initial=0.0)
     eigenvalues = jnp.where(flat, 0, eigenvalues)
@@ -89,11 +89,7 @@ def model_decrease(grad: Float[Array, " n"], hessian: Float[Array, "n n"], step:
 
 def newton_step(spectrum: Spectrum) -> Float[Array, " n"]:
     """−H⁺g: the Newton step, with flat directions left out (the minimum-norm step)."""
-    inverse = jnp.where(
-        spectrum.eigenvalues != 0,
-        spectrum.coefficients / jnp.where(spectrum.eigenvalues != 0, spectrum.eigenvalues, 1),
-        0,
-    )
+    inverse = safe_divide(spectrum.coefficients, spectrum.eigenvalues, where=spectrum.eigenvalues != 0)
     return -spectrum.eigenvectors @ inverse
 
 
@@ -103,7 +99,7 @@ def condition_number(spectrum: Spectrum) -> Scalar:
     positive = spectrum.eigenvalues > 0
     smallest = jnp.min(jnp.where(positive, spectrum.eigenvalues, jnp.inf), initial=jnp.inf)
     largest = jnp.max(jnp.abs(spectrum.eigenvalues), initial=0.0)
-    return jnp.where(jnp.any(positive), largest / jnp.where(jnp.any(positive), smallest, 1), 1)
+    return jnp.where(jnp.any(positive), safe_divide(largest, smallest), 1)
 
 
 def is_converged(spectrum: Spectrum, step_is_small: Bool[Array, ""]) -> Bool[Array, ""]:
@@ -152,7 +148,7 @@ def trust_region_step(spectrum: Spectrum, radius: Scalar) -> tuple[Float[Array, 
     gap = 1 - floor_norm**2
     # √ has an infinite derivative at 0: keep it out of the untaken branch, so that
     # differentiating through the solver (RecursiveCheckpointAdjoint) stays NaN-free.
-    along = jnp.where(gap > 0, jnp.sqrt(jnp.where(gap > 0, gap, 1)), 0)
+    along = safe_sqrt(gap)
     hard_step = floor_step.at[0].add(along)
 
     # Case 3, the boundary: solve |q(σ)| = 1 for σ > floor by Newton's method from a
@@ -165,7 +161,7 @@ def trust_region_step(spectrum: Spectrum, radius: Scalar) -> tuple[Float[Array, 
         denominators = eigenvalues + shift
         q_squared = safe_divide(a, denominators) ** 2
         q_norm_squared = jnp.sum(q_squared)
-        q_norm = jnp.sqrt(jnp.where(q_norm_squared > 0, q_norm_squared, 1)) * (q_norm_squared > 0)
+        q_norm = safe_sqrt(q_norm_squared)
         update = safe_divide(q_norm_squared, jnp.sum(safe_divide(q_squared, denominators))) * (q_norm - 1)
         shift = shift + jnp.maximum(update, 0)
     boundary_step = unit_step(shift)
