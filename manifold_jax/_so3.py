@@ -229,10 +229,10 @@ class SO3(AbstractManifold):
         return quaternion.log(quaternion.multiply(quaternion.conjugate(self.wxyz), other.wxyz))
 
     def step_limit(self, tangent: Float[Array, "*batch 3"]) -> Float[Array, ""]:
-        return _rotation_step_limit(tangent, self.max_step)
+        return rotation_step_limit(tangent, self.max_step)
 
 
-def _rotation_step_limit(rotation_tangent: Float[Array, "*batch k"], max_step: float) -> Float[Array, ""]:
+def rotation_step_limit(rotation_tangent: Float[Array, "*batch k"], max_step: float) -> Float[Array, ""]:
     """min(1, max_step / max |ω|) over a batch of rotation-like tangent blocks."""
     norm = safe_norm(rotation_tangent)
     largest = jnp.max(norm, initial=0.0)

@@ -17,7 +17,7 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 from . import _quaternion as quaternion
 from ._manifold import AbstractManifold
 from ._misc import check_last_axes, floating, refuse_nonfinite, safe_norm, scaled
-from ._so3 import SO3, _rotation_step_limit
+from ._so3 import SO3, rotation_step_limit
 
 
 def _in_plane(omega: Float[Array, "*batch 2"]) -> Float[Array, "*batch 3"]:
@@ -167,4 +167,4 @@ class S2(AbstractManifold):
         return omega
 
     def step_limit(self, tangent: Float[Array, "*batch 2"]) -> Float[Array, ""]:
-        return _rotation_step_limit(tangent, SO3.max_step)
+        return rotation_step_limit(tangent, SO3.max_step)
