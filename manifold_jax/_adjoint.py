@@ -39,8 +39,10 @@ import optimistix as optx
 from optimistix.internal import implicit_jvp
 
 from ._chart import pullback
+from ._least_squares import AbstractChartLeastSquaresSolver
 from ._manifold import local, retract, tangent_dim, tangent_dtype
 from ._misc import usable_scale
+from ._newton import OPERATOR_THRESHOLD, Newton
 from .losses import robust_cost
 
 
@@ -81,12 +83,12 @@ class NormalisedCG(lx.AbstractLinearSolver):
 
 
 def _operator_solve(solver: Any, y0: Any) -> bool:
-    """Whether the adjoint solves with products H·v: when the solver itself does, or,
-    for a solver without that choice, from the same tangent dimension."""
-    from ._newton import OPERATOR_THRESHOLD
-
+    """Whether the adjoint solves with products H·v: when the solver itself does
+    (`mj.Newton`, whose `hessian` chooses), or, for a solver without that choice (the
+    least-squares solvers form JᵀJ, but the adjoint's H is the full Hessian; any
+    optimistix solver), from the same tangent dimension."""
     n = tangent_dim(y0)
-    if hasattr(solver, "uses_operator") and hasattr(solver, "hessian"):
+    if isinstance(solver, Newton):
         return solver.uses_operator(n)
     return n >= OPERATOR_THRESHOLD
 
@@ -95,7 +97,7 @@ def _scalar_objective(fn, solver):
     """The scalar objective whose chart gradient vanishes at the solution, with aux:
     for a least-squares solver ½Σ|r|², or ½Σρ(|rᵢ|²) when it has a robust `loss`."""
     if isinstance(solver, optx.AbstractLeastSquaresSolver):
-        loss = getattr(solver, "loss", None)
+        loss = solver.loss if isinstance(solver, AbstractChartLeastSquaresSolver) else None
 
         def objective(y, args):
             residual, aux = fn(y, args)

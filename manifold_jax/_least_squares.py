@@ -7,10 +7,12 @@ a loss, corrected as Ceres does (`_gauss_newton_model`).
 """
 
 from collections.abc import Callable
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 import optimistix as optx
+from equinox import AbstractVar
 from jaxtyping import PyTree, Scalar
 
 from ._chart import residual_jacobian_aux
@@ -68,7 +70,27 @@ def _gauss_newton_model(fn, y, args, loss: AbstractLoss | None = None):
     return f, grad, hessian, aux
 
 
-class GaussNewton(AbstractChartSolver, optx.AbstractLeastSquaresSolver):
+class AbstractChartLeastSquaresSolver(AbstractChartSolver, optx.AbstractLeastSquaresSolver):
+    """Base of `GaussNewton` and `LevenbergMarquardt`: the chart loop on the
+    Gauss–Newton model of ½Σρ(|rᵢ|²), with the robust loss `loss` (None: ½Σ|r|²).
+
+    The entry points and the adjoint read `loss` from here (`mj.least_squares`'s
+    `loss=` is put into this field). The model is dense: JᵀJ is formed.
+    """
+
+    loss: AbstractVar[AbstractLoss | None]
+    # No operator path (`uses_operator` is False), so no CG.
+    cg_max_steps: ClassVar[None] = None
+
+    def uses_operator(self, n: int) -> bool:
+        del n
+        return False
+
+    def model(self, fn, y, args):
+        return _gauss_newton_model(fn, y, args, self.loss)
+
+
+class GaussNewton(AbstractChartLeastSquaresSolver):
     """Gauss–Newton in the chart: the step −(JᵀJ)⁺Jᵀr, always taken.
 
     Quadratic convergence on zero-residual problems, linear otherwise; no safeguard,
@@ -81,16 +103,16 @@ class GaussNewton(AbstractChartSolver, optx.AbstractLeastSquaresSolver):
     rtol: float | None = None
     atol: float | None = None
     norm: Callable[[PyTree], Scalar] = optx.max_norm
-    initial_radius: float = 1.0
-    accept_cutoff: float = 1e-4
     loss: AbstractLoss | None = None
+    # Every step is taken (`always_accept`), so there is no acceptance test and no
+    # trust radius to choose: these are constants, not arguments. The loop's state
+    # still carries the radius, which only its stall test reads.
+    initial_radius: ClassVar[float] = 1.0
+    accept_cutoff: ClassVar[float] = 1e-4
 
     @property
     def always_accept(self) -> bool:
         return True
-
-    def model(self, fn, y, args):
-        return _gauss_newton_model(fn, y, args, self.loss)
 
     def propose(self, grad, hessian, spectrum, radius):
         # −(JᵀJ)⁺Jᵀr: the minimum-norm step, finite when the residuals do not
@@ -101,7 +123,7 @@ class GaussNewton(AbstractChartSolver, optx.AbstractLeastSquaresSolver):
         return radius
 
 
-class LevenbergMarquardt(AbstractChartSolver, optx.AbstractLeastSquaresSolver):
+class LevenbergMarquardt(AbstractChartLeastSquaresSolver):
     """Levenberg–Marquardt in the chart, as Ceres does it: the step solves
     (JᵀJ + D/Δ) p = −Jᵀr with D the diagonal of JᵀJ clamped to [1e-6, 1e32] (relative
     to the largest entry of JᵀJ, so scale-free), and Δ
@@ -124,9 +146,6 @@ class LevenbergMarquardt(AbstractChartSolver, optx.AbstractLeastSquaresSolver):
     @property
     def always_accept(self) -> bool:
         return False
-
-    def model(self, fn, y, args):
-        return _gauss_newton_model(fn, y, args, self.loss)
 
     def propose(self, grad, hessian, spectrum, radius):
         # Ceres clamps the diagonal to [1e-6, 1e32] in absolute terms; here after

@@ -22,9 +22,12 @@ class AbstractManifold(eqx.Module):
     Points are pytrees batched by leading axes: a point of `batch_shape` (N,) is a
     product of N points, with a tangent vector of shape (N, tangent_dim).
 
-    Subclasses implement `batch_shape`, `retract` and `local`; they may override
-    `retract_second_order` (a cheaper map for the chart derivatives at 0) and
-    `step_limit` (where their chart stops being trustworthy).
+    Subclasses implement `batch_shape`, `retract`, `local`, `retract_second_order`
+    (a cheaper map for the chart derivatives at 0; `return self.retract(tangent)` when
+    there is none) and `step_limit` (where their chart stops being trustworthy;
+    `return jnp.ones((), tangent.dtype)` when it never does). Every method is abstract,
+    and every concrete manifold final (equinox's abstract-or-final rule), so that no
+    default is silently inherited where a manifold needed its own.
     """
 
     tangent_dim: eqx.AbstractClassVar[int]
@@ -42,19 +45,20 @@ class AbstractManifold(eqx.Module):
     def local(self, other: Self) -> Float[Array, "*batch dim"]:
         """The chart coordinates of `other`: the inverse of `retract`."""
 
+    @abc.abstractmethod
     def retract_second_order(self, tangent: Float[Array, "*batch dim"]) -> Self:
         """A map that agrees with `retract` to second order at `tangent = 0`.
 
         Only its value, first and second derivatives at 0 are ever used (by
         `value_grad_hessian`), so a manifold may return something cheaper than the
-        exact retraction here. The default is the exact retraction.
+        exact retraction here (or the exact retraction itself).
         """
-        return self.retract(tangent)
 
+    @abc.abstractmethod
     def step_limit(self, tangent: Float[Array, "*batch dim"]) -> Float[Array, ""]:
         """The largest t ≤ 1 such that `retract(t · tangent)` stays where the chart is
-        one-to-one and the solvers' quadratic models can be trusted. Default 1."""
-        return jnp.ones((), dtype=tangent.dtype)
+        one-to-one and the solvers' quadratic models can be trusted (1 everywhere for
+        a chart that is one-to-one on the whole tangent space)."""
 
 
 def is_point(x) -> bool:

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import PyTree
 
+from ._least_squares import AbstractChartLeastSquaresSolver
 from ._misc import safe_divide
 from .losses import (
     AbstractLoss,
@@ -105,10 +106,9 @@ def _solve(fn, solver, loss, y0, args, *, options, max_steps, adjoint, throw) ->
     return optx.least_squares(fn, _with_loss(solver, loss), y0, args, **common)
 
 
-def _loosened(solver):
-    """`solver` with rtol = atol = `STAGE_TOLERANCE`, where it has them."""
-    if not (hasattr(solver, "rtol") and hasattr(solver, "atol")):
-        return solver
+def _loosened(solver: optx.AbstractIterativeSolver):
+    """`solver` with rtol = atol = `STAGE_TOLERANCE` (every optimistix solver has them:
+    `optx.AbstractIterativeSolver` declares both)."""
     return eqx.tree_at(
         lambda s: (s.rtol, s.atol), solver, (STAGE_TOLERANCE, STAGE_TOLERANCE), is_leaf=lambda x: x is None
     )
@@ -195,9 +195,10 @@ def robust_least_squares(
     own. With `graduated`, `sol.stats` also holds `gnc_stages` (surrogate stages before
     the final solve) and `gnc_steps` (solver steps over all stages, the first
     least-squares solve included)."""
-    if loss is None:
-        loss = getattr(solver, "loss", None)
-    if not isinstance(solver, optx.AbstractMinimiser) and not hasattr(solver, "loss"):
+    has_loss = isinstance(solver, AbstractChartLeastSquaresSolver)
+    if loss is None and has_loss:
+        loss = solver.loss
+    if not isinstance(solver, optx.AbstractMinimiser) and not has_loss:
         raise TypeError(
             f"a robust loss needs mj.GaussNewton, mj.LevenbergMarquardt or a minimiser (mj.Newton); "
             f"{type(solver).__name__} has no `loss`."

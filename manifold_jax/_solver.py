@@ -123,6 +123,8 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
     Subclasses say how to build the model (`model`), how to step from it (`propose`),
     and how the trust radius (or inverse damping) responds to the model's fit
     (`next_radius`). `always_accept` turns off the acceptance test (pure steps).
+    `uses_operator` chooses between a dense H and products H·v, which take at most
+    `cg_max_steps` CG iterations per step.
     """
 
     rtol: AbstractVar[float | None]
@@ -132,6 +134,8 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
     # The least ratio of actual to predicted decrease at which a step is taken
     # (Nocedal & Wright's η in Algorithm 4.1; Ceres' min_relative_decrease).
     accept_cutoff: AbstractVar[float]
+    # The most CG iterations per step on the operator path; None: 2n + 10 (`steihaug`).
+    cg_max_steps: AbstractVar[int | None]
 
     @property
     @abc.abstractmethod
@@ -153,11 +157,10 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
     def next_radius(self, radius: Scalar, step_norm: Scalar, ratio: Scalar) -> Scalar:
         """The radius after a step whose actual/predicted decrease was `ratio`."""
 
+    @abc.abstractmethod
     def uses_operator(self, n: int) -> bool:
         """Whether the model's Hessian is used only through products H·v (the
         Steihaug–Toint path) at tangent dimension `n`; False: a dense n×n H."""
-        del n
-        return False
 
     def _tolerances(self, dtype) -> tuple[float, float]:
         rtol = default_tolerance(dtype) if self.rtol is None else self.rtol
@@ -273,7 +276,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             grad,
             radius,
             precondition=BlockPreconditioner.from_blocks(index, blocks),
-            max_steps=getattr(self, "cg_max_steps", None),
+            max_steps=self.cg_max_steps,
             curvature_scale=curvature_scale,
             length=length,
         )
