@@ -20,6 +20,14 @@ from ._solver import AbstractChartSolver
 from ._trust_region import newton_step
 from .losses import AbstractLoss, block_size
 
+# Ceres' min_lm_diagonal and max_lm_diagonal (Solver::Options): the clamp on LM's
+# diagonal D, here relative to the largest entry of JᵀJ.
+_MIN_DIAGONAL = 1e-6
+_MAX_DIAGONAL = 1e32
+# A rejected step divides Δ by this. Ceres divides by 2, 4, 8, … over consecutive
+# rejections (its decrease_factor doubles); a fixed factor keeps no count in the state.
+_REJECTED_DIVISOR = 4
+
 
 def _gauss_newton_model(fn, y, args, loss: AbstractLoss | None = None):
     """(f, g, H, aux) of ½Σᵢ ρ(sᵢ), sᵢ = |rᵢ|² over the residual blocks (½Σ|r|² when
@@ -126,13 +134,22 @@ class GaussNewton(AbstractChartLeastSquaresSolver):
 class LevenbergMarquardt(AbstractChartLeastSquaresSolver):
     """Levenberg–Marquardt in the chart, as Ceres does it: the step solves
     (JᵀJ + D/Δ) p = −Jᵀr with D the diagonal of JᵀJ clamped to [1e-6, 1e32] (relative
-    to the largest entry of JᵀJ, so scale-free), and Δ
-    grows after good steps and shrinks after rejected ones (a rejected step costs one
-    residual evaluation and leaves the point unchanged).
+    to the largest entry of JᵀJ, so scale-free), and Δ grows after good steps and
+    shrinks after rejected ones (a rejected step costs one residual evaluation and
+    leaves the point unchanged).
 
-    **Arguments:** `rtol`, `atol`, `norm` as for `Newton`; `initial_radius` is
-    Ceres' initial trust region radius, 1e4; `loss`: a robust loss (`mj.losses`) on
-    each residual block, None for ½Σ|r|².
+    **The "radius" Δ is an inverse damping**, not a length: the damping is D/Δ, so a
+    larger Δ gives a longer, less damped step, and Δ → ∞ the Gauss–Newton step. The
+    name is Ceres' (`initial_trust_region_radius`; its LevenbergMarquardtStrategy also
+    damps by D/radius), and the loop's (`AbstractChartSolver` keeps one `radius` for
+    every method): the `initial_radius` and `max_radius` arguments, and the solver
+    state's `radius`, are this Δ. No step is cut to a length |p| ≤ Δ; only a chart's
+    `step_limit` cuts it.
+
+    **Arguments:** `rtol`, `atol`, `norm` as for `Newton`; `initial_radius`: the
+    first Δ, Ceres' 1e4; `max_radius`: the largest Δ, Ceres' 1e16; `accept_cutoff`:
+    the least actual/predicted decrease at which a step is taken; `loss`: a robust
+    loss (`mj.losses`) on each residual block, None for ½Σ|r|².
     """
 
     rtol: float | None = None
@@ -151,7 +168,7 @@ class LevenbergMarquardt(AbstractChartLeastSquaresSolver):
         # Ceres clamps the diagonal to [1e-6, 1e32] in absolute terms; here after
         # dividing JᵀJ by its largest entry, so that no step depends on the scale of f.
         diagonal = jnp.diag(hessian) / spectrum.scale
-        damping = jnp.clip(diagonal, 1e-6, 1e32) / radius
+        damping = jnp.clip(diagonal, _MIN_DIAGONAL, _MAX_DIAGONAL) / radius
         step = -jnp.linalg.solve(hessian / spectrum.scale + jnp.diag(damping), grad / spectrum.scale)
         # Damped, so never quite the model's minimiser; but shorter than it and along a
         # direction of descent, so a step that shrank the gradient and lowered f by the
@@ -161,5 +178,6 @@ class LevenbergMarquardt(AbstractChartLeastSquaresSolver):
     def next_radius(self, radius, step_norm, ratio):
         del step_norm
         good = ratio > self.accept_cutoff
+        # Nielsen's update, as Ceres' LevenbergMarquardtStrategy::StepAccepted.
         grown = radius / jnp.maximum(1 / 3, 1 - (2 * ratio - 1) ** 3)
-        return jnp.where(good, jnp.minimum(grown, self.max_radius), radius / 4)
+        return jnp.where(good, jnp.minimum(grown, self.max_radius), radius / _REJECTED_DIVISOR)

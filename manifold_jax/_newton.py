@@ -21,6 +21,10 @@ OPERATOR_THRESHOLD = 60
 
 _HESSIAN_CHOICES = ("auto", "dense", "operator")
 
+# A step counts as at the boundary when |p| ≥ (1 − this)·Δ: the boundary step is scaled
+# onto |p| = Δ, which then holds up to rounding.
+_BOUNDARY_SLACK = 1e-6
+
 
 class Newton(AbstractChartSolver, optx.AbstractMinimiser):
     """Newton's method on a manifold, by the construction of Taylor & Kriegman (1994).
@@ -137,7 +141,6 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
         if self.pure:
             return radius
         poor = ~(ratio >= self.low_cutoff)  # also when the ratio is NaN: a non-finite trial point
-        # "At the boundary" up to the rounding of |p| (the step is scaled onto it).
-        good_at_boundary = (ratio > self.high_cutoff) & (step_norm >= (1 - 1e-6) * radius)
+        good_at_boundary = (ratio > self.high_cutoff) & (step_norm >= (1 - _BOUNDARY_SLACK) * radius)
         grown = jnp.minimum(self.high_constant * radius, self.max_radius)
         return jnp.where(poor, self.low_constant * step_norm, jnp.where(good_at_boundary, grown, radius))

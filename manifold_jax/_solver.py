@@ -50,6 +50,7 @@ from ._steihaug import (
     steihaug,
 )
 from ._trust_region import (
+    FLAT_CURVATURE,
     Spectrum,
     condition_number,
     is_converged,
@@ -62,6 +63,18 @@ from ._trust_region import (
 # `RESULTS.where`), so a stop without evidence of a minimum reuses this one, and the
 # entry points raise it with a message of their own.
 NOT_A_MINIMUM = optx.RESULTS.nonlinear_divergence
+
+# The ratio credited to an uncut Newton step that shrank the gradient and lowered f by
+# the trapezoid rule (`_decrease_ratio`): above the default `accept_cutoff` (1e-4), and
+# neutral to both radius rules (between Newton's `low_cutoff` 0.25 and `high_cutoff`
+# 0.75; LM's update divides Δ by max(1/3, 1 − (2·0.5 − 1)³) = 1).
+_NEWTON_WORKED_RATIO = 0.5
+# A Newton step at the rounding floor that is longer than this fraction of the previous
+# one has stopped converging (a converging one shrinks quadratically; `_at_rounding_floor`).
+_FLOOR_SHRINK = 0.5
+# A radius below this many eps times 1 + |y| is at the rounding level of the point:
+# nothing is left to try, and the loop stops without evidence of a minimum.
+_STALL_RADIUS = 10
 
 
 def default_tolerance(dtype) -> float:
@@ -84,6 +97,9 @@ class ChartSolverState(eqx.Module):
 
     `proposed_is_newton` says whether `proposed` is the model's own minimiser, uncut
     by the radius or a chart's `step_limit` (see the acceptance rule in `step`).
+
+    `radius` is the trust radius Δ of `Newton` (a length in the chart), and the
+    inverse damping Δ of `LevenbergMarquardt` (its docstring says why the name).
 
     `hessian` is the chart Hessian (n, n) on the dense path and an empty array on the
     operator path, which never forms it (its products are recomputed from `fn`,
@@ -211,7 +227,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         gradient_shrank = safe_norm(grad_eval / scale) < safe_norm(state.grad / scale)
         trapezoid_decrease = -0.5 * (state.grad + grad_eval) @ state.proposed
         newton_worked = state.proposed_is_newton & gradient_shrank & (trapezoid_decrease >= 0)
-        ratio = jnp.where(newton_worked, jnp.maximum(ratio, 0.5), ratio)
+        ratio = jnp.where(newton_worked, jnp.maximum(ratio, _NEWTON_WORKED_RATIO), ratio)
         return jnp.where(finite, ratio, -jnp.inf)
 
     def _at_rounding_floor(self, y, condition, newton_norm, previous_newton_norm, dtype, tolerance) -> Bool[Array, ""]:
@@ -231,7 +247,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         """
         floor = jnp.finfo(dtype).eps * condition * (1 + self.norm(y))
         floor = jnp.minimum(floor, jnp.sqrt(tolerance))
-        return (newton_norm <= floor) & (newton_norm >= 0.5 * previous_newton_norm)
+        return (newton_norm <= floor) & (newton_norm >= _FLOOR_SHRINK * previous_newton_norm)
 
     def _dense_plan(self, fn, y, args, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
         """Steps 2–3 from the dense model: diagonalise H once and read off the Newton
@@ -290,7 +306,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
 
         def evidence():
             smallest, largest, smallest_positive, lowest = lanczos_extremes(hvp, n, grad.dtype)
-            convex = smallest >= -n * jnp.finfo(grad.dtype).eps * jnp.abs(largest)
+            convex = smallest >= -FLAT_CURVATURE * n * jnp.finfo(grad.dtype).eps * jnp.abs(largest)
             condition = safe_divide(jnp.abs(largest), smallest_positive)
             condition = jnp.where(jnp.isfinite(smallest_positive), condition, 1)
             at_floor = self._at_rounding_floor(y, condition, newton_norm, state.newton_norm, dtype, tolerance)
@@ -351,7 +367,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         # 4. Stop at a minimum; or, without that evidence, when nothing is left to try:
         # the radius has shrunk to rounding level, or a pure step is within tolerance at
         # a point that is not a minimum (a saddle).
-        stalled = radius <= 10 * jnp.finfo(dtype).eps * (1 + self.norm(y))
+        stalled = radius <= _STALL_RADIUS * jnp.finfo(dtype).eps * (1 + self.norm(y))
         stuck = self.always_accept & (self.norm(proposed) <= tolerance)
         result = optx.RESULTS.where(plan.converged, optx.RESULTS.successful, NOT_A_MINIMUM)
         result = optx.RESULTS.where(model_finite, result, optx.RESULTS.nonfinite)

@@ -51,11 +51,18 @@ from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar, ScalarLike
 from ._chart import chart_origin, pullback
 from ._manifold import _leaf_size, _leaves, is_point
 from ._misc import safe_divide, safe_norm, usable_scale
+from ._trust_region import FLAT_CURVATURE, FLAT_GRADIENT
 
 # Rounds of random-sign probes for the diagonal blocks (b products each).
 _PROBE_ROUNDS = 2
 # Lanczos steps for the extreme-eigenvalue estimates (fewer when n is smaller).
 _LANCZOS_STEPS = 40
+# The largest default forcing term η: Nocedal & Wright's min(0.5, √|g|) (§7.1), which
+# keeps the inexact Newton method superlinear.
+_FORCING_CAP = 0.5
+# Lanczos stops (breaks down) when the next β is below this many eps times the largest
+# |α| or β so far: the Krylov space is exhausted to rounding.
+_BREAKDOWN = 10
 
 
 def chart_hvp(fn: Callable, y: PyTree, args) -> tuple[Float[Array, " n"], Callable]:
@@ -282,13 +289,13 @@ def steihaug(
     z0 = precondition(g)
     if forcing is None:
         # |M⁻¹g| in tangent units: undo the normalisation of g.
-        forcing = jnp.clip(jnp.sqrt(safe_norm(z0) * g_scale), jnp.sqrt(eps), 0.5)
+        forcing = jnp.clip(jnp.sqrt(safe_norm(z0) * g_scale), jnp.sqrt(eps), _FORCING_CAP)
     if curvature_scale is None:
         curvature_scale = safe_norm(hvp(g))  # |H ĝ| ≤ λmax, ≥ the Rayleigh quotient
-    flat_tolerance = n * eps * curvature_scale
+    flat_tolerance = FLAT_CURVATURE * n * eps * curvature_scale
     # The rounding level of g in units of |g| (`model_spectrum`'s noise): a residual
     # below it is solved, and a slope below it along a flat direction is no slope.
-    noise = 2 * n * eps * (1 + safe_divide(curvature_scale * length, g_scale))
+    noise = FLAT_GRADIENT * n * eps * (1 + safe_divide(curvature_scale * length, g_scale))
     target = jnp.maximum(forcing, noise)
 
     class Carry(eqx.Module):
@@ -417,7 +424,7 @@ def lanczos_extremes(
         w = w - basis.T @ (basis @ w)
         beta = safe_norm(w)
         scale = jnp.maximum(jnp.abs(alpha), jnp.max(jnp.abs(betas), initial=0.0))
-        breakdown = done | (beta <= 10 * eps * jnp.maximum(scale, jnp.finfo(dtype).tiny))
+        breakdown = done | (beta <= _BREAKDOWN * eps * jnp.maximum(scale, jnp.finfo(dtype).tiny))
         alphas = alphas.at[j].set(jnp.where(done, alphas[0], alpha))
         betas = betas.at[j].set(jnp.where(breakdown, 0, beta))
         nxt = jnp.where(breakdown, 0, safe_divide(1, beta)) * w
@@ -432,7 +439,7 @@ def lanczos_extremes(
     lowest = basis.T @ vectors[:, 0]
     lowest = lowest * safe_divide(1, safe_norm(lowest))
     largest_abs = jnp.max(jnp.abs(ritz))
-    flat = jnp.abs(ritz) <= n * eps * largest_abs
+    flat = jnp.abs(ritz) <= FLAT_CURVATURE * n * eps * largest_abs
     positive = (ritz > 0) & ~flat
     smallest_positive = jnp.min(jnp.where(positive, ritz, jnp.inf))
     return ritz[0], ritz[-1], smallest_positive, lowest

@@ -42,9 +42,10 @@ _SECULAR_ITERATIONS = 8
 # gradient component along a flat direction. Any eigenvalue still negative after that
 # is negative curvature, to the trust-region step and to the test of convergence alike:
 # in float32 a threshold of 100·n·eps let a fit with two nearly parallel pairs stop on
-# the weakly curved twist 2 rad from its minimum (benchmarks/success.py).
-_FLAT_CURVATURE = 1.0
-_FLAT_GRADIENT = 2.0
+# the weakly curved twist 2 rad from its minimum (benchmarks/success.py). The operator
+# path (`_steihaug.py`, `_solver.py`) uses the same two thresholds.
+FLAT_CURVATURE = 1.0
+FLAT_GRADIENT = 2.0
 
 
 class Spectrum(eqx.Module):
@@ -74,10 +75,10 @@ def model_spectrum(grad: Float[Array, " n"], hessian: Float[Array, "n n"], lengt
     largest = jnp.max(jnp.abs(hessian), initial=0.0)
     scale = usable_scale(largest).astype(grad.dtype)
     eigenvalues, eigenvectors = symmetric_eigh(hessian / scale)
-    flat = jnp.abs(eigenvalues) <= _FLAT_CURVATURE * n * eps * jnp.max(jnp.abs(eigenvalues), initial=0.0)
+    flat = jnp.abs(eigenvalues) <= FLAT_CURVATURE * n * eps * jnp.max(jnp.abs(eigenvalues), initial=0.0)
     eigenvalues = jnp.where(flat, 0, eigenvalues)
     coefficients = eigenvectors.T @ (grad / scale)
-    noise = _FLAT_GRADIENT * n * eps * (safe_norm(coefficients) + length)
+    noise = FLAT_GRADIENT * n * eps * (safe_norm(coefficients) + length)
     coefficients = jnp.where(flat & (jnp.abs(coefficients) <= noise), 0, coefficients)
     return Spectrum(eigenvalues, eigenvectors, coefficients, scale)
 
