@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 from typing import Any, cast
 
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -71,7 +72,7 @@ _AXIS = "batch"
 #   end up waiting: 4 simulated devices hung at 1500 problems per device, and not in
 #   chunks of 1024 (10⁴ and 4·10⁴ problems).
 # On accelerators a shard is one batch: they want all the parallel work at once.
-_CPU_CHUNK = 1024
+CPU_CHUNK = 1024
 
 
 def _fixed_trip_loop(cond_fun, body_fun, init_val, *, max_steps, **kwargs):
@@ -122,7 +123,7 @@ def _batch_size(dynamic: PyTree) -> int:
     return cast(int, size)  # not None: refused above
 
 
-def _layout(batch_size: int, num_devices: int, chunk_size: int | None) -> tuple[int, int]:
+def chunk_layout(batch_size: int, num_devices: int, chunk_size: int | None) -> tuple[int, int]:
     """(chunks per device, problems per chunk). Chunks are balanced (their sizes differ
     by at most one before padding), so the padding is at most about one problem per
     chunk, not up to a whole chunk."""
@@ -131,31 +132,59 @@ def _layout(batch_size: int, num_devices: int, chunk_size: int | None) -> tuple[
     return num_chunks, -(-per_device // num_chunks)
 
 
-def _pad(x, padded_size: int):
+def pad_with_last(x, padded_size: int):
+    """`x` lengthened along its first axis to `padded_size` by copies of its last entry."""
     extra = padded_size - x.shape[0]
     if extra == 0:
         return x
     return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
 
 
-def _split_solution(sol: optx.Solution, static_box: list) -> PyTree:
-    # vmap and shard_map carry arrays only; the rest (the solver state's static fields,
-    # stats["max_steps"]) is the same for every problem and is put back afterwards.
+def split_solution(sol: optx.Solution) -> tuple[PyTree, eqxi.Static]:
+    """The solution's arrays, and the rest as a pytree node without leaves.
+
+    vmap, `lax.map` and `shard_map` carry arrays only; the rest (the solver state's
+    static fields, stats["max_steps"]) is the same for every problem, and `eqxi.Static`
+    carries it through them unbatched, as `eqx.filter_vmap` does, for `join_solution`
+    to put back: nothing leaves a trace except through its outputs."""
     dynamic, static = eqx.partition(sol, eqx.is_array)
-    static_box[:] = [static]
-    return dynamic
+    return dynamic, eqxi.Static(static)
+
+
+def join_solution(parts: tuple[PyTree, eqxi.Static]) -> optx.Solution:
+    """The inverse of `split_solution`, batched or not."""
+    dynamic, static = parts
+    return eqx.combine(dynamic, static.value)
+
+
+def solve_in_chunks(solve: Callable, problems: PyTree, num_chunks: int, per_chunk: int, groups: int = 1) -> PyTree:
+    """`solve` (vmapped over a chunk) over `groups` contiguous blocks (one per device) of
+    `num_chunks` chunks of `per_chunk` problems each: the k-th step of a `lax.map`
+    solves the k-th chunk of every block at once."""
+    if num_chunks == 1:
+        return solve(problems)
+    per_group = num_chunks * per_chunk
+
+    def to_chunks(x):
+        x = x.reshape(groups, num_chunks, per_chunk, *x.shape[1:]).swapaxes(0, 1)
+        return x.reshape(num_chunks, groups * per_chunk, *x.shape[3:])
+
+    def from_chunks(x):
+        x = x.reshape(num_chunks, groups, per_chunk, *x.shape[2:]).swapaxes(0, 1)
+        return x.reshape(groups * per_group, *x.shape[3:])
+
+    return jax.tree.map(from_chunks, jax.lax.map(solve, jax.tree.map(to_chunks, problems)))
 
 
 @eqx.filter_jit
 def _batch_solve(fn, dynamic, static, solver, max_steps, adjoint, has_aux, options, chunk_size, devices, compress=None):
     batch_size = _batch_size(dynamic)
-    num_chunks, per_chunk = _layout(batch_size, len(devices), chunk_size)
+    num_chunks, per_chunk = chunk_layout(batch_size, len(devices), chunk_size)
     per_device = num_chunks * per_chunk
-    padded = jax.tree.map(ft.partial(_pad, padded_size=len(devices) * per_device), dynamic)
+    padded = jax.tree.map(ft.partial(pad_with_last, padded_size=len(devices) * per_device), dynamic)
     # Arrays inside `fn` (an equinox Module's parameters, say) are inputs like the
     # problems, so that the derivative rule below sees them.
     fn_arrays, fn_static = eqx.partition(fn, eqx.is_array)
-    static_box: list = []
 
     def solve_one(fn_arrays, problem):
         y0, args = eqx.combine(problem, static)
@@ -171,30 +200,17 @@ def _batch_solve(fn, dynamic, static, solver, max_steps, adjoint, has_aux, optio
             options=options,
             compress=compress,
         )
-        return _split_solution(sol, static_box)
+        return split_solution(sol)
 
-    def solve_in_chunks(fn_arrays, problems, groups=1):
-        # `groups` contiguous blocks (one per device) of `num_chunks` chunks each; the
-        # k-th step of the `lax.map` solves the k-th chunk of every block at once.
+    def solve_all(fn_arrays, problems, groups=1):
         solve = jax.vmap(ft.partial(solve_one, fn_arrays))
-        if num_chunks == 1:
-            return solve(problems)
-
-        def to_chunks(x):
-            x = x.reshape(groups, num_chunks, per_chunk, *x.shape[1:]).swapaxes(0, 1)
-            return x.reshape(num_chunks, groups * per_chunk, *x.shape[3:])
-
-        def from_chunks(x):
-            x = x.reshape(num_chunks, groups, per_chunk, *x.shape[2:]).swapaxes(0, 1)
-            return x.reshape(groups * per_device, *x.shape[3:])
-
-        return jax.tree.map(from_chunks, jax.lax.map(solve, jax.tree.map(to_chunks, problems)))
+        return solve_in_chunks(solve, problems, num_chunks, per_chunk, groups)
 
     @jax.custom_jvp
     def solve_sharded(fn_arrays, problems):
         spec = PartitionSpec(_AXIS)
         return _shard_map(
-            ft.partial(solve_in_chunks, fn_arrays),
+            ft.partial(solve_all, fn_arrays),
             mesh=Mesh(np.asarray(devices), (_AXIS,)),
             in_specs=(spec,),
             out_specs=spec,
@@ -211,21 +227,21 @@ def _batch_solve(fn, dynamic, static, solver, max_steps, adjoint, has_aux, optio
         # the same arrays, with XLA's automatic sharding, and only under differentiation.
         fn_arrays, (_, args) = primals
         fn_arrays_dot, (_, args_dot) = tangents
-        solved = solve_sharded(fn_arrays, primals[1])
+        solved, rest = solve_sharded(fn_arrays, primals[1])
         y_star = jax.lax.stop_gradient(solved.value)
-        restart = lambda f, a: solve_in_chunks(f, (y_star, a), groups=len(devices))
+        restart = lambda f, a: solve_all(f, (y_star, a), groups=len(devices))[0]  # noqa: E731
         _, solved_dot = jax.jvp(restart, (fn_arrays, args), (fn_arrays_dot, args_dot))
-        return solved, solved_dot
+        return (solved, rest), (solved_dot, rest)
 
     if len(devices) == 1:
-        solved = solve_in_chunks(fn_arrays, padded)
+        solved, rest = solve_all(fn_arrays, padded)
     else:
-        solved = solve_sharded(fn_arrays, padded)
+        solved, rest = solve_sharded(fn_arrays, padded)
     if len(devices) * per_device != batch_size:
         # An uneven slice of a sharded array comes back replicated on every device;
         # without padding the answers stay sharded like the problems.
         solved = jax.tree.map(lambda x: x[:batch_size], solved)
-    return eqx.combine(solved, static_box[0])
+    return join_solution((solved, rest))
 
 
 @accepts_jaxlie  # jaxlie SO3/SE3 in y0: solved on mj points, returned as jaxlie
@@ -272,7 +288,7 @@ def batch_minimise(
         chunks also save time when convergence speeds vary. `None` (default): 1024
         on CPU devices (faster than one batch from about 10⁴ problems on, whose state
         leaves the caches: benchmarks/NOTES.md, "Scaling"; and it avoids a jaxlib
-        deadlock with several CPU devices; see `_CPU_CHUNK`), the whole shard on
+        deadlock with several CPU devices; see `CPU_CHUNK`), the whole shard on
         accelerators. Same answers, up to the last bits (see below).
     - `devices`: the devices to shard over; default `jax.devices()` (all of them,
         on every host). Pass `[jax.devices()[0]]` for a single-device solve.
@@ -325,7 +341,7 @@ def batch_minimise(
     if not devices:
         raise ValueError("batch_minimise: devices is empty.")
     if chunk_size is None and all(d.platform == "cpu" for d in devices):
-        chunk_size = _CPU_CHUNK
+        chunk_size = CPU_CHUNK
     dynamic, static = eqx.partition((y0, args), eqx.is_array)
     solve = ft.partial(_batch_solve, fn, static=static, solver=solver, max_steps=max_steps, adjoint=adjoint,
                        has_aux=has_aux, options=options, chunk_size=chunk_size, devices=devices,

@@ -31,7 +31,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import PyTree
 
-from ._batch import _CPU_CHUNK, _layout, _pad, _split_solution
+from ._batch import CPU_CHUNK, chunk_layout, join_solution, pad_with_last, solve_in_chunks, split_solution
 from ._interop import accepts_jaxlie
 from ._minimise import maximise as _maximise, minimise as _minimise
 
@@ -51,19 +51,16 @@ def _chunked(solve: Callable, batch: PyTree, chunk_size: int | None) -> PyTree:
     over balanced chunks, padded by repeating the last entry)."""
     dynamic, static = eqx.partition(batch, eqx.is_array)
     size = _leading_size(dynamic, "the batch")
-    static_box: list = []
+    num_chunks, per_chunk = chunk_layout(size, 1, chunk_size)
+    padded = jax.tree.map(ft.partial(pad_with_last, padded_size=num_chunks * per_chunk), dynamic)
 
-    def solve_dynamic(entry):
-        return _split_solution(solve(eqx.combine(entry, static)), static_box)
+    def solve_entry(entry):
+        return split_solution(solve(eqx.combine(entry, static)))
 
-    num_chunks, per_chunk = _layout(size, 1, chunk_size)
-    if num_chunks == 1:
-        return eqx.combine(jax.vmap(solve_dynamic)(dynamic), static_box[0])
-    padded = jax.tree.map(ft.partial(_pad, padded_size=num_chunks * per_chunk), dynamic)
-    chunks = jax.tree.map(lambda x: x.reshape(num_chunks, per_chunk, *x.shape[1:]), padded)
-    solved = jax.lax.map(jax.vmap(solve_dynamic), chunks)
-    solved = jax.tree.map(lambda x: x.reshape(num_chunks * per_chunk, *x.shape[2:])[:size], solved)
-    return eqx.combine(solved, static_box[0])
+    solved, rest = solve_in_chunks(jax.vmap(solve_entry), padded, num_chunks, per_chunk)
+    if num_chunks * per_chunk != size:
+        solved = jax.tree.map(lambda x: x[:size], solved)
+    return join_solution((solved, rest))
 
 
 # Two starts reach "the same" optimum when their values differ by at most this times the
@@ -184,6 +181,6 @@ def multistart(
         return one_problem(args, chunk_size)
     _leading_size(args, "args (batched=True)")
     if chunk_size is None and jax.default_backend() == "cpu":
-        chunk_size = _CPU_CHUNK
+        chunk_size = CPU_CHUNK
     problems_per_chunk = None if chunk_size is None else max(1, chunk_size // size)
     return _chunked(lambda a: one_problem(a, None), args, problems_per_chunk)
