@@ -178,10 +178,13 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         """Whether the model's Hessian is used only through products H·v (the
         Steihaug–Toint path) at tangent dimension `n`; False: a dense n×n H."""
 
-    def _tolerances(self, dtype) -> tuple[float, float]:
+    def _tolerance(self, y: PyTree, f_dtype) -> tuple[jnp.dtype, Scalar]:
+        """The working dtype at `y` (`working_dtype`) and the tolerance on the Newton
+        step there, atol + rtol·norm(y)."""
+        dtype = working_dtype(y, f_dtype)
         rtol = default_tolerance(dtype) if self.rtol is None else self.rtol
         atol = default_tolerance(dtype) if self.atol is None else self.atol
-        return rtol, atol
+        return dtype, atol + rtol * self.norm(y)
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> ChartSolverState:
         del fn, args, options, tags
@@ -332,19 +335,38 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         finite = jnp.all(jnp.isfinite(blocks)) & jnp.all(jnp.isfinite(result.step)) & jnp.isfinite(decrease)
         return _Plan(converged, newton_norm, proposed, is_newton, decrease, finite)
 
+    def _accept(self, state: ChartSolverState, f_eval, grad_eval, finite) -> tuple[Bool[Array, ""], Scalar]:
+        """Step 1: whether `y_eval` is taken, and the radius after the step to it."""
+        ratio = self._decrease_ratio(state, f_eval, grad_eval, finite)
+        if self.always_accept:
+            accept = jnp.array(True)
+        else:
+            accept = state.first_step | (finite & (ratio > self.accept_cutoff))
+        radius = jnp.where(
+            state.first_step, state.radius, self.next_radius(state.radius, safe_norm(state.proposed), ratio)
+        )
+        return accept, radius
+
+    def _stop(
+        self, y, plan: _Plan, proposed, radius, model_finite, dtype, tolerance
+    ) -> tuple[Bool[Array, ""], optx.RESULTS]:
+        """Step 4: whether to stop, and the verdict on `y`. Stop at a minimum; or,
+        without that evidence, when nothing is left to try: the radius has shrunk to
+        rounding level, or a pure step is within tolerance at a point that is not a
+        minimum (a saddle)."""
+        stalled = radius <= _STALL_RADIUS * jnp.finfo(dtype).eps * (1 + self.norm(y))
+        stuck = self.always_accept & (self.norm(proposed) <= tolerance)
+        result = optx.RESULTS.where(plan.converged, optx.RESULTS.successful, NOT_A_MINIMUM)
+        result = optx.RESULTS.where(model_finite, result, optx.RESULTS.nonfinite)
+        return plan.converged | stalled | stuck | ~model_finite, result
+
     def step(self, fn, y, args, options, state: ChartSolverState, tags):
         del options, tags
         f_eval, grad_eval, hessian_eval, aux_eval = self.model(fn, state.y_eval, args)
         finite = jnp.isfinite(f_eval) & jnp.all(jnp.isfinite(grad_eval)) & jnp.all(jnp.isfinite(hessian_eval))
 
         # 1. Accept or reject y_eval.
-        ratio = self._decrease_ratio(state, f_eval, grad_eval, finite)
-        accept = state.first_step | (finite & (ratio > self.accept_cutoff))
-        if self.always_accept:
-            accept = jnp.array(True)
-        radius = jnp.where(
-            state.first_step, state.radius, self.next_radius(state.radius, safe_norm(state.proposed), ratio)
-        )
+        accept, radius = self._accept(state, f_eval, grad_eval, finite)
         y, f, grad, hessian, aux = tree_where(
             accept,
             (state.y_eval, f_eval, grad_eval, hessian_eval, aux_eval),
@@ -356,21 +378,14 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         # and f's precisions (`working_dtype`). 3. The next step, inside the chart's
         # trusted domain (pure methods take their step as it is: that is what makes
         # them pure). From a dense H, or from products H·v only (`uses_operator`).
-        dtype = working_dtype(y, f.dtype)
-        rtol, atol = self._tolerances(dtype)
-        tolerance = atol + rtol * self.norm(y)
+        dtype, tolerance = self._tolerance(y, f.dtype)
         plan = self._operator_plan if self.uses_operator(grad.shape[0]) else self._dense_plan
         plan = plan(fn, y, args, grad, hessian, radius, state, dtype, tolerance)
         model_finite = model_finite & plan.finite
         proposed = jnp.where(model_finite, plan.proposed, 0)
 
-        # 4. Stop at a minimum; or, without that evidence, when nothing is left to try:
-        # the radius has shrunk to rounding level, or a pure step is within tolerance at
-        # a point that is not a minimum (a saddle).
-        stalled = radius <= _STALL_RADIUS * jnp.finfo(dtype).eps * (1 + self.norm(y))
-        stuck = self.always_accept & (self.norm(proposed) <= tolerance)
-        result = optx.RESULTS.where(plan.converged, optx.RESULTS.successful, NOT_A_MINIMUM)
-        result = optx.RESULTS.where(model_finite, result, optx.RESULTS.nonfinite)
+        # 4. Stop, or go on.
+        terminate, result = self._stop(y, plan, proposed, radius, model_finite, dtype, tolerance)
         new_state = ChartSolverState(
             first_step=jnp.array(False),
             y_eval=retract(y, proposed),
@@ -383,7 +398,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             newton_norm=plan.newton_norm,
             predicted_decrease=plan.predicted_decrease,
             radius=radius,
-            terminate=plan.converged | stalled | stuck | ~model_finite,
+            terminate=terminate,
             result=result,
             num_accepted_steps=state.num_accepted_steps + accept.astype(int),
         )
