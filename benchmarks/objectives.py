@@ -104,6 +104,7 @@ class Family(NamedTuple):
     maximise: bool = False
     oracle: Any = None  # the NumPy closed form, or None
     close: Callable | None = None  # close(y, oracle) -> bool (N,)
+    residual: Callable | None = None  # where cost = Σ residual² exactly (derivatives.py's Gauss–Newton)
 
 
 # -- methods ---------------------------------------------------------------------------
@@ -302,7 +303,7 @@ def wahba_family(rng, n: int, pairs: int, weighted: bool = False, fraction: floa
         closed=closed,
         compress=not weighted,
     )
-    return Family(name, cost, args, methods, "mj batch_minimise", oracle=oracle, close=_angle_ok)
+    return Family(name, cost, args, methods, "mj batch_minimise", oracle=oracle, close=_angle_ok, residual=residual)
 
 
 def eq5_family(rng, n: int) -> Family:
@@ -368,7 +369,9 @@ def point_to_point_family(rng, n: int) -> Family:
     methods = methods_for(
         cost, y0, args, flat=(se3_from_flat, jnp.zeros((n, 6), DTYPE)), residual=residual, closed=closed
     )
-    return Family("SE(3) point-to-point", cost, args, methods, "mj batch_minimise", oracle=(R, t), close=close)
+    return Family(
+        "SE(3) point-to-point", cost, args, methods, "mj batch_minimise", oracle=(R, t), close=close, residual=residual
+    )
 
 
 def point_to_plane_family(rng, n: int) -> Family:
@@ -387,7 +390,7 @@ def point_to_plane_family(rng, n: int) -> Family:
 
     y0, x0 = _se3_starts(*_perturbed(rng, rotation, translation, 0.3, 0.3))
     methods = methods_for(cost, y0, args, flat=(se3_from_flat, x0), residual=residual)
-    return Family("SE(3) point-to-plane", cost, args, methods, "mj batch_minimise")
+    return Family("SE(3) point-to-plane", cost, args, methods, "mj batch_minimise", residual=residual)
 
 
 def pnp_family(rng, n: int) -> Family:
@@ -406,7 +409,7 @@ def pnp_family(rng, n: int) -> Family:
 
     y0, x0 = _se3_starts(*_perturbed(rng, rotation, translation, 0.2, 0.3))
     methods = methods_for(cost, y0, args, flat=(se3_from_flat, x0), residual=residual)
-    return Family("PnP, reprojection error", cost, args, methods, "mj least_squares (LM)")
+    return Family("PnP, reprojection error", cost, args, methods, "mj least_squares (LM)", residual=residual)
 
 
 def rayleigh_family(rng, n: int) -> Family:
@@ -469,7 +472,14 @@ def line_family(rng, n: int) -> Family:
     x0 = jnp.asarray(np.concatenate([start_point, start_direction], axis=-1))
     methods = methods_for(cost, y0, args, flat=(line_from_flat, x0), residual=residual, closed=closed)
     return Family(
-        "line fit (Line3)", cost, args, methods, "mj least_squares (LM)", oracle=_pca(points, np), close=close
+        "line fit (Line3)",
+        cost,
+        args,
+        methods,
+        "mj least_squares (LM)",
+        oracle=_pca(points, np),
+        close=close,
+        residual=residual,
     )
 
 
@@ -501,7 +511,7 @@ def similarity_family(rng, n: int) -> Family:
     )
     return Family(
         "similarity (SO3, log-scale, t)", cost, args, methods, "mj least_squares (LM)",
-        oracle=umeyama(p, q, scale=True), close=close,
+        oracle=umeyama(p, q, scale=True), close=close, residual=residual,
     )  # fmt: skip
 
 
