@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
-from jaxtyping import ArrayLike, Float, Scalar
+from jaxtyping import Array, ArrayLike, Float, Scalar
 
 from ._misc import scaled_norm
 from ._so3 import SO3
@@ -208,7 +208,7 @@ def wahba_uniqueness(
     u: Float[ArrayLike, "*batch n 3"],
     v: Float[ArrayLike, "*batch n 3"],
     weights: Float[ArrayLike, "*batch n"] | None = None,
-) -> Float[ArrayLike, "*batch"]:
+) -> Float[np.ndarray | Array, "*batch"]:
     """How well the data fix the minimiser of Σ w|u − R v|²: (s₂ + d s₃)/s₁ ∈ [0, 2].
 
     With B = Σ w u vᵀ = U diag(s₁, s₂, s₃) Vᵀ (s₁ ≥ s₂ ≥ s₃ ≥ 0) and d = det U det V,
@@ -256,7 +256,7 @@ def wahba_svd(
     u: Float[ArrayLike, "*batch n 3"],
     v: Float[ArrayLike, "*batch n 3"],
     weights: Float[ArrayLike, "*batch n"] | None = None,
-) -> Float[ArrayLike, "*batch 3 3"]:
+) -> Float[np.ndarray | Array, "*batch 3 3"]:
     """The minimiser of Σₖ wₖ |uₖ − R vₖ|² in closed form, as a rotation matrix:
     R = U diag(1, 1, d) Vᵀ from the SVD B = Σ w u vᵀ = U S Vᵀ, d = det U det V
     (Markley 1988; Kabsch's method with the determinant fixed so that R is a rotation).
