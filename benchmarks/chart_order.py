@@ -41,7 +41,7 @@ def vmapped_solve(solver, dtype):
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     n = 1000 if options.quick else 10_000
     info = setup("chart_order", N=n)
     problems = wahba_problems(np.random.default_rng(options.seed), n)

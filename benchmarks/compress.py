@@ -29,7 +29,7 @@ from _common import (
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     num = 256 if options.quick else 2048
     info = setup("compress", N=num)
     rows, times = [], {}

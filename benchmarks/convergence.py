@@ -73,7 +73,7 @@ def estimate_order(norms: np.ndarray) -> float:
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     n = 20 if options.quick else 200
     dtype = jnp.float64
     info = setup("convergence", N=n, pairs=20, noise=0.01, steps=STEPS, dtype="float64", floor=FLOOR)

@@ -59,7 +59,7 @@ def covering_radius(kind: str, starts: np.ndarray, rng, m: int) -> float:
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     m = 10**5 if options.quick else 10**6
     ks = list(range(1, 65)) if not options.quick else [1, 2, 4, 8, 24, 64]
     info = setup("covering", samples=m, refine_from=32, k=f"{ks[0]}..{ks[-1]}")

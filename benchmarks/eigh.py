@@ -119,7 +119,7 @@ def errors(eigh, matrices: np.ndarray, dtype) -> dict:
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     n = 10_000
     info = setup("eigh", N=n)
     rng = np.random.default_rng(options.seed)

@@ -58,7 +58,7 @@ def step_times(hessian: str, y0, data, steps: int) -> list[float]:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[30, 150, 600, 3000])
     parser.add_argument("--steps", type=int, default=4)
     parser.add_argument("--dense-max", type=int, default=3000, help="largest n timed on the dense path")

@@ -265,7 +265,7 @@ def run_solvers(methods: dict, args, options) -> tuple[dict, dict]:
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     # Smaller than wahba.py's 10⁴: the slowest solvers here take milliseconds per fit.
     n = 500 if options.quick else 2000
     dtype = jnp.float64

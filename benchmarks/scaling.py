@@ -45,7 +45,7 @@ def memory_mb(compiled) -> dict:
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     sizes = [1000, 10_000, 100_000] if options.quick else [1000, 10_000, 100_000, 1_000_000]
     dtype = jnp.float64
     info = setup("scaling", sizes=sizes, dtype="float64", objective="c - 2 tr(R^T B)", start="identity")
