@@ -125,6 +125,7 @@ def best_time(fn: Callable, *args, repeats: int = 5, min_time: float = 0.05) -> 
     number = max(1, int(min_time / max(single, 1e-9)))
     best = single
     for _ in range(repeats):
+        out = None  # assigned below: number ≥ 1
         start = time.perf_counter()
         for _ in range(number):
             out = fn(*args)
@@ -145,6 +146,7 @@ def best_times(calls: dict[str, tuple[Callable, tuple]], repeats: int = 5, min_t
         numbers[name] = max(1, int(min_time / max(best[name], 1e-9)))
     for _ in range(repeats):
         for name, (fn, args) in calls.items():
+            out = None  # assigned below: numbers[name] ≥ 1
             start = time.perf_counter()
             for _ in range(numbers[name]):
                 out = fn(*args)
@@ -223,12 +225,16 @@ def closed_form_numpy(B: np.ndarray) -> np.ndarray:
     iterative solution is checked: the library's closed form `wahba_svd` of the pairs
     (B eₖ, eₖ), whose Σ u vᵀ is B."""
     B = np.asarray(B, np.float64)
-    return mj.objectives.wahba_svd(np.swapaxes(B, -1, -2), np.broadcast_to(np.eye(3), B.shape))
+    # NumPy in, NumPy out (np.asarray narrows wahba_svd's NumPy-or-JAX return type).
+    return np.asarray(mj.objectives.wahba_svd(np.swapaxes(B, -1, -2), np.broadcast_to(np.eye(3), B.shape)))
 
 
 def closed_form_jax(B: jax.Array) -> jax.Array:
     """The same closed form in JAX (batched; vmapped by some callers)."""
-    return mj.objectives.wahba_svd(jnp.swapaxes(B, -1, -2), jnp.broadcast_to(jnp.eye(3, dtype=B.dtype), B.shape))
+    # JAX in, JAX out (jnp.asarray narrows the return type; a no-op on a JAX array).
+    return jnp.asarray(
+        mj.objectives.wahba_svd(jnp.swapaxes(B, -1, -2), jnp.broadcast_to(jnp.eye(3, dtype=B.dtype), B.shape))
+    )
 
 
 def umeyama(p, q, *, scale: bool = False, closed_form: Callable = closed_form_numpy, xp=np):

@@ -84,7 +84,7 @@ def hlo_size(fn, *args) -> dict:
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     n = 100
     repeats = options.repeats or (1 if options.quick else 3)
     info = setup("compile", N=n, repeats=repeats)
@@ -128,11 +128,7 @@ def main():
     rows = []
     for name, solve, args, vmapped in cases:
         make = (lambda solve=solve: jax.vmap(solve)) if vmapped else (lambda solve=solve: solve)
-        best = None
-        for _ in range(repeats):
-            measured = compile_times(make, args)
-            if best is None or measured["first_call_s"] < best["first_call_s"]:
-                best = measured
+        best = min((compile_times(make, args) for _ in range(repeats)), key=lambda m: m["first_call_s"])
         jax.clear_caches()
         sizes = hlo_size(make(), args)
         rows.append({"case": name, **best, **sizes})

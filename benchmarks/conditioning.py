@@ -18,12 +18,14 @@ from pathlib import Path
 from _common import jnp, mj, np, optx, parse_args, print_table, setup, write_json
 from scipy.spatial.transform import Rotation
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from wahba import angle_between, wahba_closed_form, wahba_cost, wahba_high_precision, wahba_problems  # noqa: E402
+# tests/wahba.py as tests.wahba: `wahba` alone is also benchmarks/wahba.py, which a type
+# checker (and benchmarks/compile.py) finds first.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.wahba import angle_between, wahba_closed_form, wahba_cost, wahba_high_precision, wahba_problems  # noqa: E402
 
 
 def main():
-    args = parse_args(__doc__.splitlines()[0])
+    args = parse_args((__doc__ or "").partition("\n")[0])
     num = 20 if args.quick else 100
     info = setup("conditioning", problems=num)
     rows = []

@@ -94,6 +94,8 @@ def _worker(solver: str, path: Path, repeats: int) -> dict:
         # What is known so far, for a parent that times this process out.
         partial = {"dataset": path.stem, "solver": solver, "times_s": times, "iterations": out.get("iterations")}
         print("PARTIAL " + json.dumps(partial), flush=True)
+    if out is None:
+        raise ValueError(f"repeats must be at least 1, not {repeats}")
     row = {
         "dataset": path.stem,
         "solver": solver,
@@ -229,7 +231,7 @@ def _gtsam(problem: dict):
             initial.insert(key, gtsam.Rot3.Quaternion(*q))
         prior = gtsam.PriorFactorRot3(0, initial.atRot3(0), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6))
 
-        def to_mj(values):
+        def to_mj(values) -> mj.AbstractManifold:
             return mj.SO3(
                 jnp.asarray(np.stack([values.atRot3(k).toQuaternion().coeffs() for k in keys])[:, [3, 0, 1, 2]])
             )
@@ -241,7 +243,7 @@ def _gtsam(problem: dict):
         # The gauge: a prior on the first pose at its initial value.
         prior = gtsam.PriorFactorPose3(keys[0], initial.atPose3(keys[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6))
 
-        def to_mj(values):
+        def to_mj(values) -> mj.AbstractManifold:
             poses = [values.atPose3(k) for k in keys]
             wxyz = np.stack([p.rotation().toQuaternion().coeffs() for p in poses])[:, [3, 0, 1, 2]]
             return mj.SE3(mj.SO3(jnp.asarray(wxyz)), jnp.asarray(np.stack([p.translation() for p in poses])))
@@ -333,7 +335,7 @@ def _scipy(problem: dict):
         result = scipy.optimize.least_squares(
             lambda x: np.asarray(residuals(jnp.asarray(x))),
             np.zeros(6 * k),
-            jac=jacobian,
+            jac=jacobian,  # pyright: ignore[reportArgumentType]  # scipy leaves jac unannotated: pyright infers str from its default; a callable is documented
             method="trf",
             tr_solver="lsmr",
             x_scale="jac",
@@ -456,7 +458,7 @@ def readme_table(rows: list[dict]) -> str:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument("--data", type=Path, default=DATA)
     parser.add_argument("--only", nargs="+", default=["sphere_1000", "grid_1000", "rotations_10000"])
     parser.add_argument("--solvers", nargs="+", default=["gtsam", "scipy", "mj"], choices=["gtsam", "scipy", "mj"])

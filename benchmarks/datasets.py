@@ -158,7 +158,7 @@ def grid(out: Path, shape: tuple[int, int, int], seed: int) -> Path:
     order = np.empty((nx, ny, nz), dtype=np.int64)
     order[cells[:, 0], cells[:, 1], cells[:, 2]] = np.arange(k)
     truth = np.tile(np.eye(4), (k, 1, 1))
-    truth[:, :3, :3] = Rotation.random(k, random_state=rng).as_matrix()
+    truth[:, :3, :3] = Rotation.random(k, rng=rng).as_matrix()
     truth[:, :3, 3] = cells
     pairs = []
     for axis in range(3):
@@ -178,7 +178,7 @@ def grid(out: Path, shape: tuple[int, int, int], seed: int) -> Path:
 def rotations(out: Path, k: int, seed: int, edges_per_vertex: int = 10) -> Path:
     rng = np.random.default_rng(seed)
     m = edges_per_vertex * k
-    truth = Rotation.random(k, random_state=rng)
+    truth = Rotation.random(k, rng=rng)
     chain = rng.permutation(k)
     i, j = [chain[:-1]], [chain[1:]]
     have = set(zip(np.minimum(chain[:-1], chain[1:]).tolist(), np.maximum(chain[:-1], chain[1:]).tolist()))
@@ -199,7 +199,7 @@ def rotations(out: Path, k: int, seed: int, edges_per_vertex: int = 10) -> Path:
         needed -= len(keep)
     i, j = np.concatenate(i), np.concatenate(j)
     noise = Rotation.from_rotvec(SIGMA_AVERAGING * rng.normal(size=(m, 3)))
-    measured = truth[i].inv() * truth[j] * noise
+    measured = truth[i].inv() * truth[j] * noise  # pyright: ignore[reportArgumentType]  # scipy's Rotation.__getitem__ is annotated int | slice but takes index arrays, as documented
     path = out / f"rotations_{k}.npz"
     np.savez(
         path,
@@ -230,7 +230,7 @@ GRIDS = {1000: (10, 10, 10), 10000: (25, 20, 20)}
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument("--out", type=Path, default=DATA, help="output directory (default benchmarks/data)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000], choices=sorted(SPHERES))
     parser.add_argument("--seed", type=int, default=0)

@@ -557,6 +557,7 @@ def run_family(family: Family, repeats: int) -> list[dict]:
         kind = family.methods[name].kind
         flag = None if flag is None else np.asarray(flag)
         if family.oracle is not None:
+            assert family.close is not None, f"{family.name}: an oracle needs its test, close"
             success = np.asarray(family.close(y, family.oracle))
             if kind == "mj":
                 success = success & flag
@@ -660,7 +661,7 @@ def extra_options(parser) -> None:
 
 def main():
     options = parse_args(
-        __doc__.splitlines()[0],
+        (__doc__ or "").partition("\n")[0],
         extra_options,
     )
     if options.readme:

@@ -24,11 +24,12 @@ import optimistix as optx
 from scipy.spatial.transform import Rotation
 
 jax.config.update("jax_enable_x64", True)
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from wahba import angle_between, wahba_closed_form, wahba_cost, wahba_problems  # noqa: E402
-
+# tests/wahba.py as tests.wahba: `wahba` alone is also benchmarks/wahba.py, which a type
+# checker (and benchmarks/compile.py) finds first.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import manifold_jax as mj  # noqa: E402
 from manifold_jax.objectives import wahba_uniqueness  # noqa: E402
+from tests.wahba import angle_between, wahba_closed_form, wahba_cost, wahba_problems  # noqa: E402
 
 
 def row(label, u, v, w, dtype, point_dtype=None):
@@ -81,7 +82,7 @@ def main():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(300, 1, 3))
     parallel = np.concatenate([a, a + 1e-2 * rng.normal(size=a.shape)], axis=1)
-    turned = np.einsum("nij,nkj->nki", Rotation.random(300, random_state=4).as_matrix(), parallel)
+    turned = np.einsum("nij,nkj->nki", Rotation.random(300, random_state=4).as_matrix(), parallel)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     row("two pairs 1e-2 rad apart, float32", turned, parallel, np.ones((300, 2)), jnp.float32)
     row("float32 point, float64 data", u, v, w, jnp.float64, jnp.float32)
     nan_beyond = lambda r, d: jnp.where(r.wxyz[0] > 0.975, wahba_cost(r, d), jnp.nan)

@@ -167,7 +167,7 @@ def cold_first_call(n: int) -> float:
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     sizes = [1, 100, 1000] if options.quick else [1, 100, 10_000, 100_000]
     compile_n = 1000 if options.quick else 10_000
     subset = 200 if options.quick else 1000  # scipy loop
@@ -259,11 +259,13 @@ def main():
             "uv": (jnp.asarray(problems["u"], dtype), jnp.asarray(problems["v"], dtype)),
         }
         for name, (solve, which, _) in table.items():
-            best = None
-            for _ in range(1 if options.quick else 2):
-                measured = compile_times(lambda solve=solve: jax.vmap(solve), data[which])
-                if best is None or measured["first_call_s"] < best["first_call_s"]:
-                    best = measured
+            best = min(
+                (
+                    compile_times(lambda solve=solve: jax.vmap(solve), data[which])
+                    for _ in range(1 if options.quick else 2)
+                ),
+                key=lambda m: m["first_call_s"],
+            )
             compile_rows.append({"method": name, "dtype": dtype.__name__, "N": compile_n, **best})
 
     cold = min(cold_first_call(compile_n) for _ in range(1 if options.quick else 2))
@@ -298,7 +300,7 @@ def main():
 
     # The targets of issue 6, at N = 10⁴, float64, default solver.
     def find(method, n, dtype="float64"):
-        return next((r for r in rows if r["method"] == method and r["N"] == n and r["dtype"] == dtype), None)
+        return next(r for r in rows if r["method"] == method and r["N"] == n and r["dtype"] == dtype)
 
     target_n = 10_000 if not options.quick else 1000
     default, bfgs = find(DEFAULT, target_n), find("optimistix BFGS, rotvec", target_n)
