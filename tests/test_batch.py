@@ -37,7 +37,7 @@ ACROSS_SHAPES = 1e-9
 
 def _problems(batch, seed=0, points=5):
     rng = np.random.default_rng(seed)
-    rotation = Rotation.random(batch, random_state=seed).as_matrix()
+    rotation = Rotation.random(batch, random_state=seed).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     v = rng.standard_normal((batch, points, 3))
     u = np.einsum("nij,nkj->nki", rotation, v) + 0.01 * rng.standard_normal(v.shape)
     return u, v

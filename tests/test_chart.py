@@ -50,7 +50,7 @@ def _data(seed):
 @pytest.mark.parametrize("seed", range(4))
 def test_value_grad_hessian_against_scipy_finite_differences(seed):
     data = _data(seed)
-    r0 = Rotation.random(random_state=seed)
+    r0 = Rotation.random(random_state=seed)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     y = mj.SO3.from_quaternion(np.roll(r0.as_quat(), 1))
     f, g, H = mj.value_grad_hessian(_objective_jax, y, jax.tree.map(jnp.asarray, data))
     chart = _chart_numpy(r0, data)

@@ -82,7 +82,7 @@ def test_directions_any_magnitude(dtype, data):
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), data=st.data())
 def test_projected_matrices_any_magnitude(dtype, seed, data):
-    rotation = Rotation.random(random_state=seed).as_matrix()
+    rotation = Rotation.random(random_state=seed).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     exponent = data.draw(_magnitude(dtype))
     atol = 64 * _EPS[dtype]
     ours = _projected((rotation * 10.0**exponent).astype(dtype))

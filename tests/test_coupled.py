@@ -74,7 +74,7 @@ def random_graph(rng, k, extra):
 
 def rotation_problem(seed, k=12, extra=20, noise=0.0):
     rng = np.random.default_rng(seed)
-    truth = Rotation.random(k, random_state=seed)
+    truth = Rotation.random(k, random_state=seed)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     i, j = random_graph(rng, k, extra)
     relative = truth[i].inv() * truth[j]
     if noise:
@@ -85,7 +85,7 @@ def rotation_problem(seed, k=12, extra=20, noise=0.0):
 
 def pose_problem(seed, k=10, extra=12, noise=0.0):
     rng = np.random.default_rng(seed)
-    rotations = Rotation.random(k, random_state=seed)
+    rotations = Rotation.random(k, random_state=seed)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     translations = rng.normal(size=(k, 3)) * 2
     i, j = random_graph(rng, k, extra)
     truth = [homogeneous(r.as_quat(scalar_first=True), t) for r, t in zip(rotations, translations)]
@@ -184,7 +184,7 @@ def test_pose_graph_cost_matches_the_matrix_logarithm(seed):
     _, graph, _, measured, info = pose_problem(seed)
     rng = np.random.default_rng(seed + 100)
     k = graph.num_nodes
-    poses = mj.SE3(mj.SO3.from_scipy(Rotation.random(k, random_state=seed + 3)), jnp.asarray(rng.normal(size=(k, 3))))
+    poses = mj.SE3(mj.SO3.from_scipy(Rotation.random(k, random_state=seed + 3)), jnp.asarray(rng.normal(size=(k, 3))))  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     # Away from θ = π for the oracle: errors of random poses have any angle, logm
     # handles them except within rounding of π.
     expected = pose_cost_oracle(matrices_of(poses), np.asarray(graph.i), np.asarray(graph.j), measured, info)
@@ -210,7 +210,7 @@ def all_rotation_costs(estimate, graph):
 
 def test_rotation_averaging_costs_match_scipy():
     truth, graph, weights = rotation_problem(3, noise=0.3)
-    estimate = Rotation.random(graph.num_nodes, random_state=11)
+    estimate = Rotation.random(graph.num_nodes, random_state=11)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     i, j = np.asarray(graph.i), np.asarray(graph.j)
     measured = graph.rotations.as_scipy()
     squared = {
@@ -228,7 +228,7 @@ def test_rotation_averaging_costs_match_scipy():
         assert rows.shape == (len(i), 3 if kind == "geodesic" else 9)
         np.testing.assert_allclose(np.sum(np.asarray(rows) ** 2, axis=-1), weights * squared[kind], rtol=1e-10)
     with pytest.raises(ValueError, match="kind"):
-        rotation_averaging_cost(mj.SO3.from_scipy(estimate), graph, kind="frobenius")
+        rotation_averaging_cost(mj.SO3.from_scipy(estimate), graph, kind="frobenius")  # pyright: ignore[reportArgumentType]  # a wrong kind on purpose
     # A batch of points (vmap), against the same oracle.
     batch = mj.SO3(jnp.stack([jnp.asarray(truth.as_quat(scalar_first=True)), mj.SO3.from_scipy(estimate).wxyz]))
     values = jax.jit(jax.vmap(rotation_averaging_cost, in_axes=(0, None)))(batch, graph)

@@ -184,4 +184,4 @@ def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="degrees of freedom"):
         mj.covariance(sol, scale="residuals", num_residuals=3)
     with pytest.raises(ValueError, match="scale"):
-        mj.covariance(sol, scale="fisher")
+        mj.covariance(sol, scale="fisher")  # pyright: ignore[reportArgumentType]  # a wrong scale on purpose

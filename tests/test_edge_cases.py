@@ -61,7 +61,7 @@ def test_nonfinite_problems_do_not_touch_the_rest_of_a_batch():
 
 
 def _rotated(v, seed=22):
-    return Rotation.random(random_state=seed).apply(np.array(v))
+    return Rotation.random(random_state=seed).apply(np.array(v))  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
 
 
 def test_collinear_vectors():

@@ -42,7 +42,7 @@ def test_fields_and_gtsam_information_convention(tmp_path):
     root = rng.normal(size=(6, 6))
     m = root @ root.T + 6 * np.eye(6)  # an information matrix in g2o's (t, R) order
     upper = " ".join(repr(float(x)) for x in m[np.triu_indices(6)])
-    q = Rotation.random(random_state=3).as_quat()  # xyzw, as g2o writes
+    q = Rotation.random(random_state=3).as_quat()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits; xyzw, as g2o writes
     t = rng.normal(size=3)
     numbers = " ".join(repr(float(x)) for x in [*t, *q])
     path = write_text(tmp_path, [vertex(10, numbers), vertex(3), edge(10, 3, numbers, upper)])
@@ -67,7 +67,7 @@ def random_problem(rng, k, m):
     ids = rng.choice(10**6, size=k, replace=False)
     i = rng.integers(0, k, m)
     j = (i + rng.integers(1, k, m)) % k  # never i
-    quaternion = lambda n: jnp.asarray(Rotation.random(n, random_state=rng).as_quat(scalar_first=True).reshape(n, 4))
+    quaternion = lambda n: jnp.asarray(Rotation.random(n, rng=rng).as_quat(scalar_first=True).reshape(n, 4))
     poses = mj.SE3(mj.SO3(quaternion(k)), jnp.asarray(rng.normal(size=(k, 3)) * 10))
     measurements = mj.SE3(mj.SO3(quaternion(m)), jnp.asarray(rng.normal(size=(m, 3)).reshape(m, 3)))
     roots = rng.normal(size=(m, 6, 6))

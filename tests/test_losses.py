@@ -162,7 +162,7 @@ def _outlier_wahba(n, fraction, seed, pairs=20, noise=0.01):
     """Unit v, u = R v + noise, the first `fraction` of the u replaced by random unit
     vectors (benchmarks/robust.py's problems)."""
     rng = np.random.default_rng(seed)
-    truth = Rotation.random(n, random_state=seed).as_matrix()
+    truth = Rotation.random(n, random_state=seed).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     v = rng.normal(size=(n, pairs, 3))
     v /= np.linalg.norm(v, axis=-1, keepdims=True)
     u = np.einsum("nij,npj->npi", truth, v) + noise * rng.normal(size=(n, pairs, 3))

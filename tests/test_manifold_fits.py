@@ -53,7 +53,7 @@ def test_rayleigh_quotient_gives_top_eigenvector():
     eigenvectors, are a saddle and a minimum: starts exactly there test the safeguard."""
     rng = np.random.default_rng(0)
     eigenvalues = np.sort(rng.normal(size=(N_PROBLEMS, 3)), axis=-1) + np.array([0.0, 0.5, 1.0])
-    basis = Rotation.random(N_PROBLEMS, random_state=1).as_matrix()
+    basis = Rotation.random(N_PROBLEMS, random_state=1).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     matrices = np.einsum("nij,nj,nkj->nik", basis, eigenvalues, basis)
     starts = rng.normal(size=(N_PROBLEMS, 3))
     starts[:10] = basis[:10, :, 1]  # the saddle
@@ -109,7 +109,7 @@ def test_registration_is_kabsch():
     random true rotations, noisy correspondences: the Kabsch solution. (From the
     identity the pure Newton step would often stop at a saddle: docs/design.md, fact 1.)"""
     rng = np.random.default_rng(3)
-    truth = Rotation.random(N_PROBLEMS, random_state=4).as_matrix()
+    truth = Rotation.random(N_PROBLEMS, random_state=4).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     source = rng.normal(size=(N_PROBLEMS, 20, 3))
     target = np.einsum("nij,nkj->nki", truth, source) + rng.normal(size=(N_PROBLEMS, 1, 3)) * 5
     target += 0.05 * rng.normal(size=target.shape)
@@ -131,7 +131,7 @@ def test_camera_pose_from_exact_projections():
     exact pinhole images, from a start 0.2 rad and 0.3 units off. The true pose is a
     zero-residual solution, so it must be recovered to rounding."""
     rng = np.random.default_rng(5)
-    truth = Rotation.random(N_PROBLEMS, random_state=6).as_matrix()
+    truth = Rotation.random(N_PROBLEMS, random_state=6).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     truth_translation = rng.normal(size=(N_PROBLEMS, 3))
     in_camera = np.concatenate(
         [rng.uniform(-2, 2, size=(N_PROBLEMS, 12, 2)), rng.uniform(4, 8, size=(N_PROBLEMS, 12, 1))], axis=-1
@@ -166,7 +166,7 @@ def test_similarity_fit_over_product_is_umeyama():
     """min Σ|q − (e^σ R p + t)|² over the product (SO3, σ, t) of a rotation, a log-scale
     (a 0-d array) and a translation, from the identity: Umeyama's closed form."""
     rng = np.random.default_rng(7)
-    truth = Rotation.random(N_PROBLEMS, random_state=8).as_matrix()
+    truth = Rotation.random(N_PROBLEMS, random_state=8).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     scale = np.exp(rng.uniform(-1, 1, size=N_PROBLEMS))
     source = rng.normal(size=(N_PROBLEMS, 15, 3))
     target = scale[:, None, None] * np.einsum("nij,nkj->nki", truth, source) + rng.normal(size=(N_PROBLEMS, 1, 3))

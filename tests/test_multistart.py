@@ -92,7 +92,7 @@ def eq5(r, args):
 def _eq5_problems(n, seed):
     """As benchmarks/robust.py: unit v, u = ±(R v + 0.01 noise) with random signs."""
     rng = np.random.default_rng(seed)
-    truth = Rotation.random(n, random_state=seed).as_matrix()
+    truth = Rotation.random(n, random_state=seed).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     v = rng.normal(size=(n, 20, 3))
     v /= np.linalg.norm(v, axis=-1, keepdims=True)
     u = np.einsum("nij,npj->npi", truth, v) + 0.01 * rng.normal(size=(n, 20, 3))
@@ -129,7 +129,7 @@ def _brute_force_eq5(u, v, starts=500, seed=0):
         total, grad, _ = _stacked_negative_eq5(jnp.asarray(phis), m)
         return float(total), np.asarray(grad)
 
-    phis = Rotation.random(starts, random_state=seed).as_rotvec().ravel()
+    phis = Rotation.random(starts, random_state=seed).as_rotvec().ravel()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     res = minimize(stacked, phis, jac=True, method="L-BFGS-B", options={"maxiter": 5000, "gtol": 1e-9, "ftol": 0})
     endpoints = res.x.reshape(-1, 3)
     values = np.asarray(_stacked_negative_eq5(jnp.asarray(res.x), m)[2])
@@ -180,7 +180,7 @@ def test_similarity_with_a_raw_scale_is_umeyama():
     off by π (a true local minimum); from a covering of 4 rotations none does."""
     rng = np.random.default_rng(2)
     n = 40
-    truth = Rotation.random(n, random_state=2).as_matrix()
+    truth = Rotation.random(n, random_state=2).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     p = rng.normal(size=(n, 15, 3))
     q = np.exp(rng.uniform(-1, 1, (n, 1, 1))) * np.einsum("nij,nkj->nki", truth, p) + rng.normal(size=(n, 1, 3))
     q += 0.05 * rng.normal(size=q.shape)

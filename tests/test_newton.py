@@ -70,7 +70,7 @@ def _paper_objective(rotation, data):
 @pytest.mark.parametrize("seed", range(5))
 def test_paper_example_maximise(seed):
     rng = np.random.default_rng(seed)
-    truth = Rotation.random(random_state=seed)
+    truth = Rotation.random(random_state=seed)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     v = rng.normal(size=(10, 3))
     u = truth.apply(v)
     axis = rng.normal(size=3)

@@ -70,7 +70,7 @@ _SCRIPT = textwrap.dedent(
     # -- rotation averaging: K = 200 rotations, m = 2000 edges (500 per device) -------
     K, M = 200, 2000
     rng = np.random.default_rng(0)
-    truth = Rotation.random(K, random_state=1)
+    truth = Rotation.random(K, random_state=1)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     i, j = random_edges(rng, K, M)
     measured = truth[i].inv() * truth[j] * Rotation.from_rotvec(0.05 * rng.normal(size=(M, 3)))
     weights = rng.uniform(0.5, 2.0, M)
@@ -127,7 +127,7 @@ _SCRIPT = textwrap.dedent(
     # the rotation one, too long for the suite; it shards the same way.)
     K, M = 16, 42
     rng = np.random.default_rng(2)
-    rotations = Rotation.random(K, random_state=3)
+    rotations = Rotation.random(K, random_state=3)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     translations = 2 * rng.normal(size=(K, 3))
     i, j = random_edges(rng, K, M)
     relative = Rotation.from_rotvec(0.05 * rng.normal(size=(M, 3)))

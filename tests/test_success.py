@@ -139,7 +139,7 @@ def test_nearly_parallel_pairs(dtype):
     rng = np.random.default_rng(5)
     a = rng.normal(size=(40, 1, 3))
     v = np.concatenate([a, a + 1e-2 * rng.normal(size=a.shape)], axis=1)
-    u = np.einsum("nij,nkj->nki", Rotation.random(40, random_state=5).as_matrix(), v)
+    u = np.einsum("nij,nkj->nki", Rotation.random(40, random_state=5).as_matrix(), v)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     w = np.ones((40, 2))
     sol = _solve((u, v, w), dtype)
     oracle = np.stack([wahba_high_precision(*problem) for problem in zip(u, v, w)])
@@ -160,7 +160,7 @@ def test_no_successful_wrong_answer_is_found(seed, log_weights, log_scale):
     oracle's, to the promised floor."""
     rng = np.random.default_rng(seed)
     v = rng.normal(size=(8, 3)) * 10.0**log_scale
-    u = Rotation.random(random_state=seed).apply(v) + 0.01 * rng.normal(size=(8, 3)) * 10.0**log_scale
+    u = Rotation.random(random_state=seed).apply(v) + 0.01 * rng.normal(size=(8, 3)) * 10.0**log_scale  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     w = 10.0 ** np.asarray(log_weights)
     sol = mj.minimise(wahba_cost, mj.SO3.identity(), (jnp.asarray(u), jnp.asarray(v), jnp.asarray(w)), throw=False)
     if sol.result != optx.RESULTS.successful:

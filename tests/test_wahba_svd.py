@@ -37,7 +37,7 @@ def test_the_determinant_fix():
     is still a rotation, scipy's, not the reflection −R."""
     rng = np.random.default_rng(3)
     v = rng.normal(size=(2, 6, 3))
-    truth = Rotation.random(2, random_state=3).as_matrix()
+    truth = Rotation.random(2, random_state=3).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     u = -np.einsum("nij,nkj->nki", truth, v) + 0.01 * rng.normal(size=v.shape)
     fitted = wahba_svd(u, v)
     np.testing.assert_allclose(np.linalg.det(fitted), 1, atol=1e-12)
