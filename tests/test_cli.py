@@ -57,7 +57,7 @@ def _main(capsys, *arguments):
 
 def _problems(rows, points, seed):
     rng = np.random.default_rng(seed)
-    rotation = Rotation.random(rows, random_state=seed)
+    rotation = Rotation.random(rows, random_state=seed)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     v = rng.standard_normal((rows, points, 3))
     u = np.stack([rotation[i].apply(v[i]) for i in range(rows)]) + 0.05 * rng.standard_normal(v.shape)
     weights = rng.uniform(0.1, 2.0, size=(rows, points))
@@ -69,9 +69,9 @@ def _scipy(u, v, weights):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            rotation, rssd, sensitivity = Rotation.align_vectors(u, v, weights=weights, return_sensitivity=True)
+            rotation, rssd, sensitivity = Rotation.align_vectors(u, v, weights=weights, return_sensitivity=True)  # pyright: ignore[reportAssignmentType]  # scipy has no overload on return_sensitivity: its return type is either tuple
         except ValueError:  # no sensitivity with an infinite weight or a single pair
-            rotation, rssd = Rotation.align_vectors(u, v, weights=weights)
+            rotation, rssd = Rotation.align_vectors(u, v, weights=weights)  # pyright: ignore[reportAssignmentType]  # scipy has no overload on return_sensitivity: its return type is either tuple
             sensitivity = np.full((3, 3), np.nan)
     return rotation, rssd, sensitivity
 
@@ -414,7 +414,7 @@ def test_infinite_weight_reduction_is_exact_on_the_constraint():
     cost = jax.jit(lambda wxyz, data: wahba_cost(mj.SO3(wxyz), data))
     finite = np.where(np.isinf(weights), 0, weights)
     for i, p in enumerate([0, 2, 4, 1]):
-        aligned, _ = Rotation.align_vectors(u[i], v[i], weights=weights[i])
+        aligned = Rotation.align_vectors(u[i], v[i], weights=weights[i])[0]
         axis = u[i, p] / np.linalg.norm(u[i, p])
         for angle in (0.0, 0.3, -2.0):
             rotation = Rotation.from_rotvec(angle * axis) * aligned
@@ -469,7 +469,7 @@ def test_uniqueness_is_the_flattest_curvature():
     ratio = wahba_uniqueness(u, v, weights)
     step = 1e-4
     for i in range(6):
-        aligned, _ = Rotation.align_vectors(u[i], v[i], weights=weights[i])
+        aligned = Rotation.align_vectors(u[i], v[i], weights=weights[i])[0]
         axis = u[i, 0] / np.linalg.norm(u[i, 0])
         cost = lambda angle: np.sum(
             weights[i, 1:]
