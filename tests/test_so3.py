@@ -21,7 +21,7 @@ def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="module")
 def rotations() -> Rotation:
     """≥ 1000 uniform rotations, rotations within 1e-6 of π, tiny ones, both signs."""
-    uniform = Rotation.random(1000, random_state=0)
+    uniform = Rotation.random(1000, random_state=0)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     rng = np.random.default_rng(1)
     axes = rng.normal(size=(100, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
@@ -54,7 +54,7 @@ def test_from_matrix(rotations):
 
 
 def test_compose(rotations, sign):
-    other = Rotation.random(len(rotations), random_state=3)
+    other = Rotation.random(len(rotations), random_state=3)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     composed = _so3(rotations, sign) @ _so3(other)
     np.testing.assert_allclose(composed.as_matrix(), (rotations * other).as_matrix(), atol=1e-13)
 
@@ -127,7 +127,7 @@ def test_from_quaternion_refuses_bad_input():
 
 
 def test_from_matrix_refuses_or_projects_non_rotations():
-    rotation = Rotation.random(random_state=5).as_matrix()
+    rotation = Rotation.random(random_state=5).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     with pytest.raises(Exception, match="not a rotation matrix"):
         mj.SO3.from_matrix(1.1 * rotation)
     with pytest.raises(Exception, match="not a rotation matrix"):
