@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 
@@ -10,7 +11,7 @@ def wahba_problems(n_problems: int, n_points: int = 20, noise: float = 0.01, see
     """Weighted Wahba data (u, v, w) for uniform random true rotations, the last
     `near_pi` of them within 1e-3 rad of a half turn."""
     rng = np.random.default_rng(seed)
-    truth = Rotation.random(n_problems, random_state=seed)
+    truth = Rotation.random(n_problems, random_state=seed)  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     if near_pi:
         axes = rng.normal(size=(near_pi, 3))
         axes /= np.linalg.norm(axes, axis=1, keepdims=True)
@@ -43,7 +44,7 @@ def wahba_cost(rotation, data):
     return jnp.sum(w * jnp.sum((u - rotation.apply(v)) ** 2, axis=-1))
 
 
-def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def angle_between(a: npt.ArrayLike, b: npt.ArrayLike) -> np.ndarray:
     """The angle of the rotation aᵀb, for stacks of rotation matrices."""
     return Rotation.from_matrix(
         np.swapaxes(np.asarray(a, dtype=np.float64), -1, -2) @ np.asarray(b, dtype=np.float64)
