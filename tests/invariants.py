@@ -104,9 +104,11 @@ def _normal(rng, shape, dtype) -> jnp.ndarray:
     return jnp.asarray(rng.normal(size=shape), dtype)
 
 
-def _identity_quaternions(shape, dtype) -> np.ndarray:
-    # numpy, not mj.SO3.identity: an eager JAX op would compile once per shape.
-    return np.broadcast_to(np.asarray([1, 0, 0, 0], dtype), tuple(shape) + (4,))
+def _identity_quaternions(shape, dtype) -> jax.Array:
+    # Built in numpy, not by mj.SO3.identity: an eager JAX op would compile once per
+    # shape. jnp.asarray only transfers it (no compilation), and the point's fields are
+    # then JAX arrays, as their annotations (Float[Array, ...]) require.
+    return jnp.asarray(np.broadcast_to(np.asarray([1, 0, 0, 0], dtype), tuple(shape) + (4,)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,7 +174,7 @@ LEAF_SPECS: dict[type, LeafSpec] = {
 # Plain arrays are Euclidean: geometry is the array, no rotational block.
 ARRAY_SPEC = LeafSpec(
     sample=_normal,
-    base=lambda shape, dtype: np.zeros(shape, dtype),
+    base=lambda shape, dtype: jnp.asarray(np.zeros(shape, dtype)),
     geometry=lambda x: np.asarray(x, np.float64),
     rotation_dims=0,
 )
@@ -224,7 +226,7 @@ def boundary_margin(leaf, dtype) -> float:
     return 1e-6
 
 
-def sample_tangent(y, rng: np.random.Generator, mode: str) -> jnp.ndarray:
+def sample_tangent(y, rng: np.random.Generator, mode: str) -> np.ndarray:
     """A flat tangent vector at `y` (`jax.tree.leaves` order).
 
     `generic`: rotational blocks uniform in direction, norm uniform in [0, 0.95 radius),
@@ -268,18 +270,20 @@ def make_point(case: str, rng: np.random.Generator, shape, dtype, mode: str = "u
     return _row(_retract_rows(y, tangent_rows(y, rng)), row)
 
 
-def tangent_rows(y, rng: np.random.Generator) -> jnp.ndarray:
+def tangent_rows(y, rng: np.random.Generator) -> np.ndarray:
     """The four tangents the round trips use, as rows: 0, generic, small, boundary."""
     return np.stack([_zeros(y)] + [sample_tangent(y, rng, mode) for mode in TANGENT_MODES])
 
 
-# Rows are picked and stacked in numpy: eager JAX indexing would compile per shape.
+# Rows are picked and stacked in numpy: eager JAX indexing would compile per shape. The
+# results go back to JAX arrays by jnp.asarray (a transfer, not a compilation), so that
+# points hold the JAX arrays their fields are annotated with.
 def _row(points, i):
-    return jax.tree.map(lambda x: np.asarray(x)[i], points)
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[i]), points)
 
 
 def _stack(*points):
-    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *points)
+    return jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *points)
 
 
 # -- comparisons ----------------------------------------------------------------------
@@ -313,7 +317,7 @@ def _raw(y) -> jnp.ndarray:
     return jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(y)])
 
 
-def _zeros(y) -> jnp.ndarray:
+def _zeros(y) -> np.ndarray:
     return np.zeros((mj.tangent_dim(y),), jnp.result_type(*jax.tree.leaves(y)))
 
 
@@ -492,7 +496,7 @@ def check_second_order(y, rng, dtype, out) -> None:
 def check_immersion(y, rng, dtype, out) -> None:
     """The finite-difference Jacobian of the (numpy) geometry of retract(y, δ) at 0 has
     rank tangent_dim(y): every chart direction moves the point."""
-    y64 = jax.tree.map(lambda x: np.asarray(x, np.float64), y)
+    y64 = jax.tree.map(lambda x: jnp.asarray(np.asarray(x, np.float64)), y)
     n = mj.tangent_dim(y)
     step = _fd_step(jnp.float64)
     basis = np.eye(n) * step
