@@ -67,7 +67,7 @@ def _wxyz(matrices: np.ndarray) -> np.ndarray:
 
 
 def _rotations(seed: int, n: int = N) -> np.ndarray:
-    return Rotation.random(n, random_state=seed).as_matrix()
+    return Rotation.random(n, random_state=seed).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
 
 
 def _homogeneous(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
@@ -349,15 +349,20 @@ def _flipped(rotations, a, b):
     return rotations @ Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix(), a, -b
 
 
+# Lines as (rotation matrices, a, b), and the fixture's two such stacks and gauge angles.
+_Lines = tuple[np.ndarray, np.ndarray, np.ndarray]
+_LinePairs = tuple[_Lines, _Lines, np.ndarray]
+
+
 @pytest.fixture(scope="module")
-def line_pairs():
+def line_pairs() -> _LinePairs:
     rng = np.random.default_rng(17)
     x = (_rotations(18), rng.normal(size=N), rng.normal(size=N))
     y = (_rotations(19), rng.normal(size=N), rng.normal(size=N))
     return x, y, rng.uniform(-np.pi, np.pi, N)
 
 
-def test_line_representations_are_one_line(line_pairs):
+def test_line_representations_are_one_line(line_pairs: _LinePairs):
     """Regauged and flipped representations have one geometry (numpy), compare
     `same_line`, and are 0 apart in the chart (GTSAM's Line3 drops ω_z and fails this)."""
     x, _, angles = line_pairs
@@ -370,7 +375,7 @@ def test_line_representations_are_one_line(line_pairs):
         np.testing.assert_allclose(_line(*x).local(_line(*other)), 0, atol=1e-12)
 
 
-def test_line_local_is_gauge_and_orientation_free(line_pairs):
+def test_line_local_is_gauge_and_orientation_free(line_pairs: _LinePairs):
     x, y, angles = line_pairs
     local = np.asarray(_line(*x).local(_line(*y)))
     assert np.all(np.linalg.norm(local[:, :2], axis=-1) <= np.pi / 2 + 1e-12)
@@ -396,7 +401,7 @@ def test_line_antipodal_directions():
     np.testing.assert_allclose(forward.local(backward), 0, atol=1e-12)
 
 
-def test_line_same_line_rejects_other_lines(line_pairs):
+def test_line_same_line_rejects_other_lines(line_pairs: _LinePairs):
     x, _, _ = line_pairs
     line = _line(*x)
     shifted = _line(x[0], x[1] + 1e-4, x[2])
