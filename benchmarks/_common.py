@@ -39,8 +39,11 @@ RESULTS = Path(__file__).resolve().parent / "results"
 # -- command line and setup -----------------------------------------------------------
 
 
-def parse_args(description: str, extra: Callable[[argparse.ArgumentParser], None] | None = None) -> argparse.Namespace:
-    """The common options (--quick, --repeats, --seed); `extra` adds a script's own."""
+def parse_args(
+    description: str, extra: Callable[[argparse.ArgumentParser], object] | None = None
+) -> argparse.Namespace:
+    """The common options (--quick, --repeats, --seed); `extra` adds a script's own (what it
+    returns, such as add_argument's Action, is ignored)."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--quick", action="store_true", help="small sizes, for development")
     parser.add_argument("--repeats", type=int, default=None, help="timing repeats (best is kept)")
