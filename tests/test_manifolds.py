@@ -21,6 +21,7 @@ from invariants import (
     round_trips,
 )
 from scipy.spatial.transform import Rotation
+from wahba import nearest_rotation
 
 import manifold_jax as mj
 
@@ -147,9 +148,8 @@ def test_se3_from_matrix_refuses_and_projects():
     with pytest.raises(ValueError, match=r"shape \(\.\.\., 4, 4\)"):
         mj.SE3.from_matrix(np.eye(3))
     noisy = rotation + 1e-3 * np.random.default_rng(4).normal(size=(3, 3))
-    u, _, vt = np.linalg.svd(noisy)
     projected = mj.SE3.from_matrix(_homogeneous(noisy, np.ones(3)), project=True)
-    np.testing.assert_allclose(projected.as_matrix(), _homogeneous(u @ vt, np.ones(3)), atol=ATOL)
+    np.testing.assert_allclose(projected.as_matrix(), _homogeneous(nearest_rotation(noisy), np.ones(3)), atol=ATOL)
 
 
 def test_se3_refuses_mismatched_batches():

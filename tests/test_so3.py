@@ -5,17 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from wahba import nearest_rotation
 
 import manifold_jax as mj
 
 
 def _wxyz(rotations: Rotation) -> np.ndarray:
     return np.roll(rotations.as_quat(), 1, axis=-1)  # scipy is xyzw
-
-
-def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The rotation angle of aᵀb for stacks of 3×3 matrices."""
-    return Rotation.from_matrix(np.swapaxes(a, -1, -2) @ b).magnitude()
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +131,5 @@ def test_from_matrix_refuses_or_projects_non_rotations():
     with pytest.raises(ValueError, match=r"shape \(\.\.\., 3, 3\)"):
         mj.SO3.from_matrix(np.eye(4))
     noisy = rotation + 1e-3 * np.random.default_rng(6).normal(size=(3, 3))
-    u, _, vt = np.linalg.svd(noisy)
-    nearest = u @ vt  # the orthogonal Procrustes oracle (det = +1 for small noise)
     projected = mj.SO3.from_matrix(noisy, project=True).as_matrix()
-    np.testing.assert_allclose(projected, nearest, atol=1e-13)
+    np.testing.assert_allclose(projected, nearest_rotation(noisy), atol=1e-13)  # orthogonal Procrustes

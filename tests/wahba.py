@@ -1,4 +1,7 @@
-"""Wahba problems and their closed-form solution (the SVD oracle), shared by tests."""
+"""Wahba problems and their closed-form solution (the SVD oracle), shared by tests: the
+nearest rotation to a matrix, Wahba, Kabsch and Umeyama, all one SVD (`nearest_rotation`)."""
+
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -24,18 +27,63 @@ def wahba_problems(n_problems: int, n_points: int = 20, noise: float = 0.01, see
     return u, v, w
 
 
-def wahba_closed_form(u, v, w):
+def _namespace(*arrays):
+    return jnp if any(isinstance(x, jax.Array) for x in arrays) else np
+
+
+def _signed_svd(m):
+    """M = U S Vᵀ with S's last entry given the sign d = det UVᵀ: (U, S·diag(1, 1, d), Vᵀ)."""
+    xp = _namespace(m)
+    left, singular, right = xp.linalg.svd(m)
+    d = xp.linalg.det(left @ right)
+    signs = xp.stack([xp.ones_like(d), xp.ones_like(d), d], axis=-1)
+    return left, singular * signs, signs[..., :, None] * right
+
+
+def nearest_rotation(m) -> Any:  # NumPy or JAX, as the input
+    """argmin_R |R − M|_F = argmax_R tr(RᵀM) over SO(3), for stacks of 3×3 matrices:
+    R = U diag(1, 1, det UVᵀ) Vᵀ with M = U S Vᵀ (orthogonal Procrustes with the
+    determinant fixed). NumPy for NumPy input, JAX (differentiable where the singular
+    values are distinct) for a JAX array. The one SVD closed form of the tests: Wahba,
+    Kabsch and Umeyama below are this of a cross-covariance."""
+    left, _, signed_right = _signed_svd(m)
+    return left @ signed_right
+
+
+def signed_singular_values(m) -> Any:  # NumPy or JAX, as the input
+    """The singular values s₁ ≥ s₂ ≥ s₃ of M with s₃'s sign det UVᵀ: tr(RᵀM) at the
+    nearest rotation is their sum, and for M = B = Σ w u vᵀ the chart Hessian of
+    Σ w|u − R v|² at the minimiser has eigenvalues 2(sᵢ + sⱼ), i < j."""
+    return _signed_svd(m)[1]
+
+
+def cross_covariance(u, v, w) -> Any:  # NumPy or JAX, as the inputs
+    """B = Σₖ wₖ uₖ vₖᵀ, for stacks (..., n, 3) and weights (..., n)."""
+    return _namespace(u, v, w).einsum("...k,...ki,...kj->...ij", w, u, v)
+
+
+def wahba_closed_form(u, v, w) -> Any:  # NumPy or JAX, as the inputs
     """argmin_R Σ w|u − R v|²: R = U diag(1, 1, det UVᵀ) Vᵀ with B = Σ w u vᵀ = U S Vᵀ.
 
     The tests' oracle, written here independently of the library. NumPy for NumPy
     inputs; with a JAX array among them, the same in JAX, differentiable (distinct
     singular values) for the tests of derivatives through a solve."""
-    xp = jnp if any(isinstance(x, jax.Array) for x in (u, v, w)) else np
-    b = xp.einsum("...k,...ki,...kj->...ij", w, u, v)
-    left, _, right = xp.linalg.svd(b)
-    d = xp.linalg.det(left @ right)
-    signs = xp.stack([xp.ones_like(d), xp.ones_like(d), d], axis=-1)
-    return left @ (signs[..., :, None] * right)
+    return nearest_rotation(cross_covariance(u, v, w))
+
+
+def umeyama(p, q, scale: bool = False):
+    """argmin Σ|q − (s R p + t)|² over rotations R and translations t (and s > 0 if
+    `scale`, else s = 1): Umeyama (1991); Kabsch without the scale. NumPy, for stacks
+    (..., n, 3). R is the Wahba closed form of the centred points, s = tr(RᵀB) / Σ|p − p̄|²
+    with B their cross-covariance (the signed singular values' sum), t = q̄ − s R p̄.
+    Returns (R, s, t)."""
+    p_mean, q_mean = p.mean(axis=-2), q.mean(axis=-2)
+    p_centred, q_centred = p - p_mean[..., None, :], q - q_mean[..., None, :]
+    b = cross_covariance(q_centred, p_centred, np.ones(p.shape[:-1]))
+    rotation = nearest_rotation(b)
+    s = np.sum(rotation * b, axis=(-1, -2)) / np.sum(p_centred**2, axis=(-1, -2)) if scale else np.ones(p.shape[:-2])
+    translation = q_mean - s[..., None] * np.einsum("...ij,...j->...i", rotation, p_mean)
+    return rotation, s, translation
 
 
 def wahba_cost(rotation, data):
