@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from wahba import cross_covariance, signed_singular_values, wahba_closed_form
 
 import manifold_jax as mj
 import manifold_jax.__main__ as cli
@@ -141,12 +142,10 @@ def test_fit_rotations_against_scipy(tmp_path, capsys):
         assert np.all(np.isnan(out["sensitivity"][i]))
 
     # The evidence behind status: a vanishing gradient, and the smallest eigenvalue of
-    # the chart Hessian, 2 (s2 + d s3) by the SVD of B.
+    # the chart Hessian, 2 (s2 + s3) with s the signed singular values of B.
     for i in _GENERIC:
-        b = np.einsum("k,ki,kj->ij", weights[i], u[i], v[i])
-        left, s, right = np.linalg.svd(b)
-        d = np.sign(np.linalg.det(left) * np.linalg.det(right))
-        np.testing.assert_allclose(out["min_eigenvalue"][i], 2 * (s[1] + d * s[2]), rtol=1e-8)
+        s = signed_singular_values(cross_covariance(u[i], v[i], weights[i]))
+        np.testing.assert_allclose(out["min_eigenvalue"][i], 2 * (s[1] + s[2]), rtol=1e-8)
         assert out["grad_norm"][i] < 1e-8 * s[0]
 
     # The relation in the help: sensitivity = 2 mean(w) R H⁻¹ Rᵀ, H the chart Hessian.
@@ -457,11 +456,8 @@ def test_uniqueness_is_the_flattest_curvature():
     ratio = wahba_uniqueness(u, v, weights)
     in_jax = jax.jit(wahba_uniqueness)(jnp.asarray(u), jnp.asarray(v), jnp.asarray(weights))
     np.testing.assert_allclose(ratio, in_jax, rtol=1e-10)
-    b = np.einsum("nk,nki,nkj->nij", weights, u, v)
-    left, s, right = np.linalg.svd(b)
-    sign = np.ones((6, 3))
-    sign[:, 2] = np.sign(np.linalg.det(left @ right))
-    best = Rotation.from_matrix((left * sign[:, None, :]) @ right).as_quat(scalar_first=True)
+    s = signed_singular_values(cross_covariance(u, v, weights))
+    best = Rotation.from_matrix(wahba_closed_form(u, v, weights)).as_quat(scalar_first=True)
     _, _, hessian = jax.vmap(_hessian)(jnp.asarray(best), wahba_data(u, v, weights))
     np.testing.assert_allclose(np.linalg.eigvalsh(np.asarray(hessian))[:, 0], 2 * s[:, 0] * ratio, rtol=1e-8)
 
