@@ -42,6 +42,7 @@ from _common import (
     rotation_vector_bfgs,
     save_figure,
     setup,
+    umeyama,
     write_json,
 )
 from _robust_losses import loss_rows  # noqa: E402
@@ -169,12 +170,7 @@ def similarity_problems(rng, n: int) -> dict:
     v = rng.standard_normal((n, SIMILARITY_POINTS, 3))
     u = scale[:, None, None] * np.einsum("nij,npj->npi", rotation, v) + rng.standard_normal((n, 1, 3))
     u += SIMILARITY_NOISE * rng.standard_normal(u.shape)
-    # Umeyama's closed form: R from the SVD of the centred cross-covariance, then s.
-    vc, uc = v - v.mean(1, keepdims=True), u - u.mean(1, keepdims=True)
-    left, singular, right = np.linalg.svd(np.einsum("npi,npj->nij", uc, vc))
-    signs = np.ones((n, 3))
-    signs[:, 2] = np.sign(np.linalg.det(left @ right))
-    best_scale = np.sum(singular * signs, 1) / np.sum(vc**2, (1, 2))
+    _, best_scale, _ = umeyama(v, u, scale=True)  # Umeyama's closed form of u ≈ s R v + t
     return {"u": u, "v": v, "scale": best_scale}
 
 
