@@ -454,7 +454,9 @@ def _jsonable(x):
 def write_json(name: str, quick: bool, payload: dict) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}{'_quick' if quick else ''}.json"
-    path.write_text(json.dumps(_jsonable(payload), indent=1) + "\n")
+    partial = path.with_name(path.name + ".partial")  # then renamed: never half a file
+    partial.write_text(json.dumps(_jsonable(payload), indent=1) + "\n")
+    os.replace(partial, path)
     print(f"wrote {path.relative_to(RESULTS.parent.parent)}")
     return path
 

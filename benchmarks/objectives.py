@@ -42,7 +42,8 @@ that of the best peer: the fastest of the peers whose success rate is within one
 of the best peer's. "first call" is the first call's wall time in this process:
 tracing, compilation and one run.
 
-Writes benchmarks/results/objectives[_quick].{json,png} and prints the table;
+Writes benchmarks/results/objectives[_quick].{json,png} (the JSON after every family,
+`setup.complete` false until the end) and prints the table;
 `--readme` prints the README's rows from the JSON already written, without running.
 """
 
@@ -680,7 +681,10 @@ def main():
             continue
         rows += run_family(family, repeats)
         print(f"  done {family.name} ({time.perf_counter() - start:.0f} s)", flush=True)
+        # After every family, so that a run cut short keeps what it measured.
+        write_json("objectives", options.quick, {"setup": {**info, "complete": False}, "rows": rows})
     info["wall_s"] = time.perf_counter() - start
+    info["complete"] = True
     print()
     print_table(rows, COLUMNS)
     print()
