@@ -62,7 +62,7 @@ def run(data, loss, solver, graduated: bool) -> str:
 
 
 def main():
-    options = parse_args(__doc__.splitlines()[0])
+    options = parse_args((__doc__ or "").partition("\n")[0])
     n = 300 if options.quick else 2000
     print("| case | model | within 1° % | successful % | steps mean / max | at 256 |")
     print("|---|---|---:|---:|---:|---:|")
