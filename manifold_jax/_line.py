@@ -70,7 +70,7 @@ class Line3(AbstractManifold):
 
     @classmethod
     def from_point_direction(
-        cls, point: Float[ArrayLike, "*batch 3"], direction: Float[ArrayLike, "*batch 3"]
+        cls, point: Float[ArrayLike, "*#batch 3"], direction: Float[ArrayLike, "*#batch 3"]
     ) -> "Line3":
         """The line through `point` along `direction` (any length; the two broadcast).
 
