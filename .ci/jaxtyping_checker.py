@@ -17,13 +17,14 @@ by one. And optimistix's `implicit_jvp` is let see through jaxtyping's wrappers
 (`_allow_checked_global_functions`).
 
 The subset (`_TESTS`) exercises the annotated code directly: SO(3) and the quaternion
-algebra with broadcasting batches, the 3×3 eigensolver, the robust losses and the
-robust and graduated solves through the implicit adjoint; small enough for CI (the
-checks make every call slower). Tests that pass malformed input on purpose, to check
-the library's own error message, are deselected (`_DESELECT`): the annotation refuses
-such input first, which is the point of it; so are the two slowest. tests/test_manifolds.py is not in the
-subset while tests/invariants.py builds points from NumPy arrays (`SO3(np.ndarray)`),
-which the fields' `Float[Array, ...]` refuse.
+algebra with broadcasting batches, every manifold's chart under the invariant harness
+(tests/invariants.py, which builds points from JAX arrays as the fields' `Float[Array,
+...]` require) and SE3, S2 and Line3 against NumPy, the 3×3 eigensolver, the robust
+losses and the robust and graduated solves through the implicit adjoint; small enough
+for CI (the checks make every call slower; test_manifolds, with its many compilations,
+is the longest). Tests that pass malformed input on purpose, to check the library's
+own error message, are deselected (`_DESELECT`): the annotation refuses such input
+first, which is the point of it; so are the two slowest.
 """
 
 import pathlib
@@ -63,6 +64,7 @@ if __name__ != "__main__":  # imported by the hook; the script itself must not i
 _ROOT = pathlib.Path(__file__).resolve().parent.parent
 _TESTS = [
     "tests/test_so3.py",
+    "tests/test_manifolds.py",
     "tests/test_eigh.py",
     "tests/test_losses.py",
 ]
@@ -70,6 +72,8 @@ _DESELECT = [
     # Wrong shapes on purpose: the annotations refuse them before the library's message.
     "tests/test_so3.py::test_from_quaternion_refuses_bad_input",
     "tests/test_so3.py::test_from_matrix_refuses_or_projects_non_rotations",
+    "tests/test_manifolds.py::test_se3_from_matrix_refuses_and_projects",
+    "tests/test_manifolds.py::test_s2_refuses",
     # Many solves each (graduated stages, derivatives under jit and vmap): the slowest
     # under the checks, while the robust solves through the adjoint stay in.
     "tests/test_losses.py::test_graduated_recovers_the_truth_under_vmap_and_jit",
