@@ -44,7 +44,7 @@ def robust_sqrt(r, data):
     return jnp.sum(jnp.sqrt(1e-6 + jnp.sum((u - r.apply(v)) ** 2, axis=-1)))
 
 
-def problem(n, seed=0, weights=False):
+def problem(n, seed=0, weights=False) -> tuple[jax.Array, ...]:
     u, v, w = wahba_problems(1, n, seed=seed)
     data = (jnp.asarray(u[0]), jnp.asarray(v[0]))
     return data + ((jnp.asarray(w[0]),) if weights else ())
@@ -95,7 +95,9 @@ def test_degree_of_point_objectives():
 
 @jax.jit
 def _coefficients(y0, data):
-    terms, x0, _ = _compress.polynomial_terms(direct, y0, data)
+    expansion = _compress.polynomial_terms(direct, y0, data)
+    assert expansion is not None  # `direct` is a polynomial in the quaternion
+    terms, x0, _ = expansion
     return _compress.fold_terms(terms, 4), x0
 
 
@@ -179,7 +181,11 @@ def test_point_to_plane_registration(point):
 
     y0 = mj.SE3.identity(dtype=jnp.float64) if point == "se3" else (mj.SO3.identity(dtype=jnp.float64), jnp.zeros(3))
     assert _compress.degree(cost, y0, (p, q, normals)) == 4
-    assert compressible(cost, y0, (p, q, normals), 6)
+    # The automatic rule: the 330 coefficients of a quartic in 7 leaves cost more per
+    # step than 20 points do, and less than 200 (benchmarks/NOTES.md, "the compressed path").
+    assert not compressible(cost, y0, (p[:20], q[:20], normals[:20]), 6)
+    many = jax.tree.map(lambda x: jnp.tile(x, (5, 1)), (p, q, normals))
+    assert compressible(cost, y0, many, 6)
     if point == "product":
         return  # the same polynomial in the same 7 leaves; solved once, on SE(3), below
     compressed = mj.minimise(cost, y0, (p, q, normals), compress=True)

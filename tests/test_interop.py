@@ -165,7 +165,7 @@ def test_least_squares_over_a_pytree_with_jaxlie_se3():
     """A similarity fit q ≈ e^σ (R p + t) over {pose: jaxlie.SE3, log_scale}: Umeyama."""
     rng = np.random.default_rng(14)
     source = rng.normal(size=(15, 3))
-    truth = Rotation.random(random_state=15).as_matrix()
+    truth = Rotation.random(random_state=15).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     target = 1.7 * source @ truth.T + np.array([0.3, -1.0, 2.0]) + 0.05 * rng.normal(size=(15, 3))
 
     def residual(y, data):
@@ -193,6 +193,7 @@ def test_batch_minimise_with_jaxlie_compiles_once():
         return _jaxlie_wahba(rotation, data)
 
     y0 = jaxlie.SO3.identity(batch_axes=(8,))
+    first = 0  # the traces of the first call, counted below
     for scale in (1.0, 2.0):
         data = (jnp.asarray(scale * u), jnp.asarray(v), jnp.asarray(w))
         sol = mj.batch_minimise(cost, y0, data)

@@ -64,14 +64,14 @@ def test_interior_step_is_newton(seed):
     newton = -np.linalg.solve(h, g)
     result = _run(h, g, 10 * np.linalg.norm(newton), forcing=1e-13)
     assert bool(result.interior) and not bool(result.boundary) and not bool(result.negative_curvature)
-    np.testing.assert_allclose(result.step, newton, rtol=1e-8, atol=1e-10 * np.linalg.norm(newton))
+    np.testing.assert_allclose(result.step, newton, rtol=1e-8, atol=1e-10 * float(np.linalg.norm(newton)))
     np.testing.assert_allclose(result.decrease, -_model(h, g, newton), rtol=1e-10)
     # Preconditioned by the (exact) 3×3 diagonal blocks: the same step.
     index = np.arange(n).reshape(-1, 3)
     blocks = jnp.asarray(np.stack([h[b][:, b] for b in index]))
     precondition = BlockPreconditioner.from_blocks(index, blocks)
     pre = _run(h, g, 10 * np.linalg.norm(newton), forcing=1e-13, precondition=precondition)
-    np.testing.assert_allclose(pre.step, newton, rtol=1e-8, atol=1e-10 * np.linalg.norm(newton))
+    np.testing.assert_allclose(pre.step, newton, rtol=1e-8, atol=1e-10 * float(np.linalg.norm(newton)))
     assert int(pre.num_steps) <= 2 * n
 
 
@@ -84,7 +84,7 @@ def test_boundary_step_against_the_exact_trust_region_step(seed):
     result = _run(h, g, radius)
     assert bool(result.boundary) and not bool(result.interior)
     np.testing.assert_allclose(np.linalg.norm(result.step), radius, rtol=1e-12)
-    exact, _ = trust_region_step(model_spectrum(jnp.asarray(g), jnp.asarray(h)), radius)
+    exact, _ = trust_region_step(model_spectrum(jnp.asarray(g), jnp.asarray(h)), jnp.asarray(radius))
     best = -_model(h, g, np.asarray(exact))
     decrease = -_model(h, g, np.asarray(result.step))
     np.testing.assert_allclose(result.decrease, decrease, rtol=1e-10)
@@ -108,7 +108,7 @@ def test_indefinite_goes_to_the_boundary(seed):
     np.testing.assert_allclose(np.linalg.norm(result.step), radius, rtol=1e-12)
     decrease = -_model(h, g, np.asarray(result.step))
     assert decrease >= _cauchy_decrease(h, g, radius) * (1 - 1e-12)
-    exact, _ = trust_region_step(model_spectrum(jnp.asarray(g), jnp.asarray(h)), radius)
+    exact, _ = trust_region_step(model_spectrum(jnp.asarray(g), jnp.asarray(h)), jnp.asarray(radius))
     assert decrease <= -_model(h, g, np.asarray(exact)) * (1 + 1e-12)
 
 
@@ -153,7 +153,7 @@ def _graph(k, seed, extra=3):
 
 def _rotation_averaging(k, seed, noise=0.0):
     rng = np.random.default_rng(seed)
-    truth = Rotation.random(k, random_state=seed).as_matrix()
+    truth = Rotation.random(k, random_state=seed).as_matrix()  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
     i, j = _graph(k, seed)
     relative = np.einsum("eba,ebc->eac", truth[i], truth[j])  # R_i^T R_j
     if noise:
@@ -171,7 +171,7 @@ def chordal_cost(r, data):
 def _up_to_gauge(a, b):
     """The largest angle between the rotations a_k and G b_k, G the best global rotation."""
     columns = lambda m: np.swapaxes(m, -1, -2).reshape(-1, 3)
-    g, _ = Rotation.align_vectors(columns(a), columns(b))  # a_k ≈ G b_k, every column
+    g = Rotation.align_vectors(columns(a), columns(b))[0]  # a_k ≈ G b_k, every column
     return np.max(Rotation.from_matrix(np.swapaxes(a, -1, -2) @ (g.as_matrix() @ b)).magnitude())
 
 
