@@ -7,8 +7,9 @@ the vmapped SVD closed form (B = Σ u vᵀ included) in the same run.
 
 Reports µs per fit (best of interleaved repeats), the ratios the issue sets as
 targets (compressed n = 2000 over compressed n = 20; compressed n = 20 over the SVD),
-steps and the largest angle to the SVD solution. Writes
-benchmarks/results/compress[_quick].json.
+steps and the largest angle to the SVD solution. Then SE(3) point-to-point at 20,
+200 and 2000 points, compressed against plain, with the automatic rule's choice
+(`se3_rows`). Writes benchmarks/results/compress[_quick].json.
 """
 
 from _common import (
@@ -20,6 +21,7 @@ from _common import (
     np,
     parse_args,
     print_table,
+    random_rotations,
     rotation_angle,
     setup,
     wahba_direct,
@@ -65,7 +67,55 @@ def main():
     }
     for key, value in ratios.items():
         print(f"{key}: {value:.2f}")
-    write_json("compress", options.quick, {**info, "rows": rows, "ratios": ratios})
+    se3 = se3_rows(options)
+    write_json("compress", options.quick, {**info, "rows": rows, "ratios": ratios, "se3_point_to_point": se3})
+
+
+def se3_rows(options) -> list[dict]:
+    """SE(3) point-to-point Σ|R p + t − q|² (330 coefficients, against SO(3)'s 70), from
+    the identity, `compress=True` against `compress=False` at 20, 200 and 2000 points,
+    with the automatic rule's choice: where compression starts paying on SE(3)."""
+    from manifold_jax import _compress
+
+    num = 32 if options.quick else 128
+    rng = np.random.default_rng(options.seed)
+
+    def cost(pose, args):
+        p, q = args
+        return jnp.sum((pose.apply(p) - q) ** 2)
+
+    y0 = mj.SE3.identity((num,), dtype=jnp.float64)
+    calls, chosen = {}, {}
+    for points in (20, 200, 2000):
+        rotation = jnp.asarray(random_rotations(rng, num))
+        p = jnp.asarray(rng.standard_normal((num, points, 3)))
+        q = jnp.einsum("nij,nkj->nki", rotation, p) + 5 * jnp.asarray(rng.standard_normal((num, 1, 3)))
+        args = (p, q + 0.05 * jnp.asarray(rng.standard_normal(q.shape)))
+        for flag in (True, False):
+            solve = jax.jit(lambda y, a, flag=flag: mj.batch_minimise(cost, y, a, compress=flag).stats["num_steps"])
+            calls[(points, flag)] = (solve, (y0, args))
+        found = []
+        one = jax.tree.map(lambda x: x[0], (mj.SE3.identity(dtype=jnp.float64), args))
+        jax.eval_shape(lambda y, a: found.append(_compress.compress(cost, y, a, 6) is not None), *one)
+        chosen[points] = found[0]
+    best = best_times(calls, repeats=options.repeats or 5)
+    rows = [
+        {
+            "points": points,
+            "compressed_us_per_fit": best[(points, True)] / num * 1e6,
+            "plain_us_per_fit": best[(points, False)] / num * 1e6,
+            "compressed_over_plain": best[(points, True)] / best[(points, False)],
+            "automatic_rule_compresses": chosen[points],
+        }
+        for points in chosen
+    ]
+    print_table(
+        rows,
+        [("points", "SE(3) points", "{}"), ("compressed_us_per_fit", "compressed µs/fit", "{:.1f}"),
+         ("plain_us_per_fit", "plain µs/fit", "{:.1f}"), ("compressed_over_plain", "ratio", "{:.2f}"),
+         ("automatic_rule_compresses", "auto compresses", "{}")],
+    )  # fmt: skip
+    return rows
 
 
 if __name__ == "__main__":

@@ -66,7 +66,11 @@ _MAX_TENSOR = 4096
 # The cost model of `_worth_it` (in units of one elementwise operation).
 _STEPS = 6
 _PASSES_PER_DIRECTION = 4
-_FIXED_WORK = 800
+# The work of one pass over the compressed polynomial, per coefficient: its monomials
+# (a gather and a product each) and their derivatives. 12.4 is what the earlier
+# constant, 70 coefficients + 800, came to for the quaternion's quartic (m = 4); a
+# constant per solve underrated the 330-coefficient quartic of SE(3) (m = 7).
+_WORK_PER_COEFFICIENT = 12.4
 _POLY_WEIGHT = 0.1  # the polynomial arithmetic is mostly wide, fused or matrix-product work
 
 
@@ -492,15 +496,17 @@ def _worth_it(counter: _Counter, coefficients: int, tangent_dim: int) -> bool:
     A plain step differentiates the objective forward-over-reverse, about
     `_PASSES_PER_DIRECTION` evaluations per tangent direction, over `_STEPS` steps;
     the compressed solve pays the polynomial arithmetic once and then the same passes
-    over the polynomial's coefficients, plus a fixed cost of its own (the monomials and
-    their derivatives) that `_FIXED_WORK` stands for. The constants were set from the
+    over the polynomial's coefficients, each pass `_WORK_PER_COEFFICIENT` operations per
+    coefficient (the monomials and their derivatives). The constants were set from the
     timings in benchmarks/NOTES.md ("Objectives as you write them"): the direct Wahba
-    objective is compressed from about 20 points on, where the two paths cost about
-    the same, and the three-point `objectives.wahba_cost` is not.
+    objective on SO(3) is compressed from about 20 points on, where the two paths cost
+    about the same, the three-point `objectives.wahba_cost` is not, and on SE(3) (330
+    coefficients) a point-to-point objective is compressed from about 60 points on
+    (measured: slower compressed at 20 points, faster at 200).
     """
     passes = _STEPS * _PASSES_PER_DIRECTION * tangent_dim
     plain = passes * counter.forward
-    compressed = counter.poly * _POLY_WEIGHT + passes * (coefficients + _FIXED_WORK)
+    compressed = counter.poly * _POLY_WEIGHT + passes * coefficients * _WORK_PER_COEFFICIENT
     return compressed < plain
 
 
