@@ -189,7 +189,8 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> ChartSolverState:
         del fn, args, options, tags
         n = tangent_dim(y)
-        dtype = f_struct.dtype
+        # A least-squares solver's f_struct is the residuals' structure: any pytree.
+        dtype = jnp.result_type(*(leaf.dtype for leaf in jax.tree.leaves(f_struct)))
         zero = jnp.zeros((), dtype)
         return ChartSolverState(
             first_step=jnp.array(True),

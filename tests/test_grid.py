@@ -56,11 +56,6 @@ def test_fit(solver, problem):
     assert np.all(error <= TOLERANCE), error
 
 
-@pytest.mark.xfail(
-    raises=AttributeError,
-    strict=True,
-    reason="AbstractChartSolver.init reads f_struct.dtype, which a pytree of residuals has not",
-)
 def test_pytree_residual():
     """`mj.least_squares` takes a residual that is any pytree of arrays (its docstring):
     a Wahba fit with its residual split into a dict matches the closed form."""
