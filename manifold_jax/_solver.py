@@ -355,7 +355,9 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         without that evidence, when nothing is left to try: the radius has shrunk to
         rounding level, or a pure step is within tolerance at a point that is not a
         minimum (a saddle)."""
-        stalled = radius <= _STALL_RADIUS * jnp.finfo(dtype).eps * (1 + self.norm(y))
+        # A pure method's radius is a constant (1), not a measure of progress: at a point
+        # of magnitude ≳ 1/(10 eps) it would read as stalled after the first step.
+        stalled = (radius <= _STALL_RADIUS * jnp.finfo(dtype).eps * (1 + self.norm(y))) & (not self.always_accept)
         stuck = self.always_accept & (self.norm(proposed) <= tolerance)
         result = optx.RESULTS.where(plan.converged, optx.RESULTS.successful, NOT_A_MINIMUM)
         result = optx.RESULTS.where(model_finite, result, optx.RESULTS.nonfinite)

@@ -204,3 +204,23 @@ def test_solve_matches_closed_form_property(axis, angle, seed):
 @jax.jit
 def _solve_jit(u, v, w):
     return mj.minimise(wahba_cost, mj.SO3.identity(dtype=u.dtype), (u, v, w), throw=False)
+
+
+@pytest.mark.parametrize("solver", ["newton-pure", "gauss-newton"])
+def test_pure_methods_far_from_the_origin_in_float32(solver):
+    """A method that takes every step keeps its radius at 1, which at |y| = 10⁶ in float32
+    is below 10 eps (1 + |y|): that must not stop it as "stalled" after one step. The
+    objective, δ² (1 + (δ/100)²) with δ = y − c (or its residuals (δ, δ²/100)), is
+    quartic far out and quadratic near c, so about half a dozen steps from δ = 1000,
+    then quadratic convergence; the answer c is exactly representable."""
+    c = jnp.float32(1_000_008.0)
+    y0 = jnp.float32(1_001_008.0)
+    if solver == "newton-pure":
+        fn = lambda y, _: (y - c) ** 2 * (1 + ((y - c) / 100) ** 2)  # noqa: E731
+        sol = mj.minimise(fn, y0, None, solver=mj.Newton(pure=True), throw=False)
+    else:
+        fn = lambda y, _: jnp.stack([y - c, (y - c) ** 2 / 100])  # noqa: E731
+        sol = mj.least_squares(fn, y0, None, solver=mj.GaussNewton(), throw=False)
+    assert sol.result == optx.RESULTS.successful
+    assert sol.stats["num_steps"] > 3
+    assert abs(float(sol.value) - float(c)) <= 1.0  # 16 float32 spacings at 10⁶
