@@ -44,8 +44,8 @@ from jaxtyping import PyTree
 
 from ._adjoint import ImplicitAdjoint
 from ._interop import accepts_jaxlie
-from ._minimise import _check_inputs, minimise
-from ._misc import tree_where
+from ._minimise import minimise
+from ._misc import check_solve_inputs, tree_where
 from ._newton import Newton
 
 try:  # jax ≥ 0.6 has `jax.shard_map` with `check_vma`; older releases only the experimental one.
@@ -328,7 +328,7 @@ def batch_minimise(
     """
     solver = Newton() if solver is None else solver
     adjoint = ImplicitAdjoint() if adjoint is None else adjoint
-    _check_inputs(y0, adjoint, max_steps)
+    check_solve_inputs(y0, adjoint, max_steps)
     if fixed_steps:
         if max_steps is None:
             raise ValueError("batch_minimise(fixed_steps=True) needs an integer max_steps.")

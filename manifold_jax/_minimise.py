@@ -5,8 +5,6 @@ from typing import Any
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
-import numpy as np
 import optimistix as optx
 from jaxtyping import PyTree
 
@@ -15,32 +13,11 @@ from ._adjoint import ImplicitAdjoint
 from ._interop import accepts_jaxlie
 from ._least_squares import LevenbergMarquardt
 from ._manifold import tangent_dim
+from ._misc import check_solve_inputs
 from ._newton import Newton
 from ._robust import robust_least_squares
 from ._solver import NOT_A_MINIMUM
 from .losses import AbstractLoss
-
-
-def _check_inputs(y0: PyTree, adjoint: optx.AbstractAdjoint, max_steps: int | None = None) -> None:
-    if max_steps is not None and (
-        isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1
-    ):
-        raise ValueError(f"max_steps must be a positive integer or None; got {max_steps!r}.")
-    for leaf in jax.tree.leaves(y0):
-        dtype = jnp.asarray(leaf).dtype
-        if jnp.issubdtype(dtype, jnp.floating) and jnp.finfo(dtype).bits < 32:
-            raise ValueError(
-                f"manifold_jax solves in float32 or float64; y0 has a {dtype} leaf, whose "
-                "precision (about 3 significant digits) cannot resolve a Newton step. "
-                "Cast y0 and args to float32."
-            )
-    if type(adjoint) is optx.ImplicitAdjoint:
-        raise ValueError(
-            "optimistix.ImplicitAdjoint differentiates the ambient condition grad f(y) = 0, "
-            "which is false at an optimum on a manifold, and gives wrong derivatives. "
-            "Use manifold_jax.ImplicitAdjoint() (the default), or "
-            "optimistix.RecursiveCheckpointAdjoint()."
-        )
 
 
 def _check_scalar_objective(fn: Callable, y0: PyTree, args: PyTree, has_aux: bool) -> None:
@@ -130,7 +107,7 @@ def minimise(
     """
     solver = Newton() if solver is None else solver
     adjoint = ImplicitAdjoint() if adjoint is None else adjoint
-    _check_inputs(y0, adjoint, max_steps)
+    check_solve_inputs(y0, adjoint, max_steps)
     _check_scalar_objective(fn, y0, args, has_aux)
     if compress is not False and not has_aux:  # a polynomial fn: its exact tensors, computed once
         fn, args = _compressed.compress(fn, y0, args, tangent_dim(y0), force=compress is True) or (fn, args)
@@ -222,7 +199,7 @@ def least_squares(
     """
     solver = LevenbergMarquardt() if solver is None else solver
     adjoint = ImplicitAdjoint() if adjoint is None else adjoint
-    _check_inputs(y0, adjoint, max_steps)
+    check_solve_inputs(y0, adjoint, max_steps)
     if loss is not None or graduated:
         return _solve(
             robust_least_squares, residual_fn, y0, args, solver, loss, graduated,

@@ -4,6 +4,8 @@ constructor makes."""
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
 
@@ -94,3 +96,27 @@ def scaled(x: Array, axis: int | tuple[int, ...] = -1) -> tuple[Array, Array]:
     """
     scale = jax.lax.stop_gradient(jnp.max(jnp.abs(x), axis=axis, keepdims=True))
     return x / jnp.where(scale > 0, scale, 1), scale
+
+
+def check_solve_inputs(y0: PyTree, adjoint: optx.AbstractAdjoint, max_steps: int | None = None) -> None:
+    """The refusals every entry point makes before tracing: `max_steps`, half-precision
+    points, and optimistix's ambient implicit adjoint (wrong on a manifold)."""
+    if max_steps is not None and (
+        isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1
+    ):
+        raise ValueError(f"max_steps must be a positive integer or None; got {max_steps!r}.")
+    for leaf in jax.tree.leaves(y0):
+        dtype = jnp.asarray(leaf).dtype
+        if jnp.issubdtype(dtype, jnp.floating) and jnp.finfo(dtype).bits < 32:
+            raise ValueError(
+                f"manifold_jax solves in float32 or float64; y0 has a {dtype} leaf, whose "
+                "precision (about 3 significant digits) cannot resolve a Newton step. "
+                "Cast y0 and args to float32."
+            )
+    if type(adjoint) is optx.ImplicitAdjoint:
+        raise ValueError(
+            "optimistix.ImplicitAdjoint differentiates the ambient condition grad f(y) = 0, "
+            "which is false at an optimum on a manifold, and gives wrong derivatives. "
+            "Use manifold_jax.ImplicitAdjoint() (the default), or "
+            "optimistix.RecursiveCheckpointAdjoint()."
+        )
