@@ -93,18 +93,18 @@ def se3_rows(options) -> list[dict]:
         args = (p, q + 0.05 * jnp.asarray(rng.standard_normal(q.shape)))
         for flag in (True, False):
             solve = jax.jit(lambda y, a, flag=flag: mj.batch_minimise(cost, y, a, compress=flag).stats["num_steps"])
-            calls[(points, flag)] = (solve, (y0, args))
+            calls[f"{points} {flag}"] = (solve, (y0, args))
         found = []
-        one = jax.tree.map(lambda x: x[0], (mj.SE3.identity(dtype=jnp.float64), args))
+        one = (mj.SE3.identity(dtype=jnp.float64), jax.tree.map(lambda x: x[0], args))
         jax.eval_shape(lambda y, a: found.append(_compress.compress(cost, y, a, 6) is not None), *one)
         chosen[points] = found[0]
     best = best_times(calls, repeats=options.repeats or 5)
     rows = [
         {
             "points": points,
-            "compressed_us_per_fit": best[(points, True)] / num * 1e6,
-            "plain_us_per_fit": best[(points, False)] / num * 1e6,
-            "compressed_over_plain": best[(points, True)] / best[(points, False)],
+            "compressed_us_per_fit": best[f"{points} True"] / num * 1e6,
+            "plain_us_per_fit": best[f"{points} False"] / num * 1e6,
+            "compressed_over_plain": best[f"{points} True"] / best[f"{points} False"],
             "automatic_rule_compresses": chosen[points],
         }
         for points in chosen
