@@ -29,8 +29,7 @@ import jax.experimental.jet as jet
 from _common import best_times, block, jax, jnp, mj, np, optx, parse_args, print_table, setup, write_json
 from objectives import FAMILIES
 
-from manifold_jax._chart import pullback, value_grad_hessian_aux
-from manifold_jax._manifold import tangent_dim
+from manifold_jax._chart import chart_origin, pullback, residual_jacobian_aux, value_grad_hessian_aux
 
 SUCCESSFUL = optx.RESULTS.successful
 
@@ -41,8 +40,7 @@ def _symmetrised(hessian):
 
 def forward_over_forward(fn, y, args):
     chart_fn = pullback(fn, y, args)
-    n = tangent_dim(y)
-    omega = jnp.zeros((n,), jnp.result_type(*jax.tree.leaves(y)))
+    omega = chart_origin(y)
 
     def value_aux(w):
         value, aux = chart_fn(w)
@@ -59,9 +57,8 @@ def forward_over_forward(fn, y, args):
 def taylor(fn, y, args):
     """H by polarisation of second-order jets: ½ d²f along eᵢ + eⱼ minus those along eᵢ, eⱼ."""
     chart_fn = pullback(fn, y, args)
-    n = tangent_dim(y)
-    dtype = jnp.result_type(*jax.tree.leaves(y))
-    omega = jnp.zeros((n,), dtype)
+    omega = chart_origin(y)
+    n, dtype = omega.size, omega.dtype
     pairs = [(i, j) for i in range(n) for j in range(i, n)]
     directions = jnp.stack([jnp.zeros(n, dtype).at[i].add(1.0).at[j].add(1.0 if j != i else 0.0) for i, j in pairs])
 
@@ -86,11 +83,7 @@ def taylor(fn, y, args):
 def gauss_newton(residual: Callable):
     def model(fn, y, args):
         del fn
-        chart_fn = pullback(lambda y_, a: residual(y_, a), y, args)
-        n = tangent_dim(y)
-        omega = jnp.zeros((n,), jnp.result_type(*jax.tree.leaves(y)))
-        flat = lambda w: jnp.ravel(chart_fn(w))  # noqa: E731
-        r, jacobian = flat(omega), jax.jacfwd(flat)(omega)
+        r, jacobian, _ = residual_jacobian_aux(lambda y_, a: (residual(y_, a), None), y, args)
         return jnp.sum(r**2), 2 * jacobian.T @ r, 2 * jacobian.T @ jacobian, None
 
     return model

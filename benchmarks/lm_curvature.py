@@ -33,6 +33,8 @@ class FullCurvatureLM(mj.LevenbergMarquardt):
         f, grad, hessian, aux = super().model(fn, y, args)
         if self.loss is None:
             return f, grad, hessian, aux
+        # The model's own linearisation, again (XLA merges the two): this script counts
+        # steps, not time, and a subclass keeps the variant out of the library.
         residual, jacobian, _ = residual_jacobian_aux(fn, y, args)
         r, jac = residual.reshape(-1, 3), jacobian.reshape(-1, 3, jacobian.shape[1])
         rho2 = self.loss.second_derivative(jnp.sum(r**2, axis=-1))
