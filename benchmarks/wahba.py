@@ -166,143 +166,159 @@ def cold_first_call(n: int) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def main():
-    options = parse_args((__doc__ or "").partition("\n")[0])
-    sizes = [1, 100, 1000] if options.quick else [1, 100, 10_000, 100_000]
-    compile_n = 1000 if options.quick else 10_000
-    subset = 200 if options.quick else 1000  # scipy loop
-    manopt_subset = 10 if options.quick else 50
-    info = setup("wahba", pairs=PAIRS, noise=NOISE, sizes=sizes, start="identity", dtypes=["float64", "float32"])
-    rows, compile_rows = [], []
-    for dtype in (jnp.float64, jnp.float32):
-        table = methods(dtype)
-        for n in sizes:
-            problems = wahba_problems(np.random.default_rng(options.seed), n, PAIRS, NOISE)
-            oracle = closed_form_numpy(problems["B"])
-            data = {
-                "B": (jnp.asarray(problems["B"], dtype), jnp.asarray(problems["c"], dtype)),
-                "uv": (jnp.asarray(problems["u"], dtype), jnp.asarray(problems["v"], dtype)),
+def solver_inputs(problems: dict, dtype) -> dict:
+    """The two data forms the methods take, in `dtype`: "B" = (B, c) and "uv" = (u, v)."""
+    return {
+        "B": (jnp.asarray(problems["B"], dtype), jnp.asarray(problems["c"], dtype)),
+        "uv": (jnp.asarray(problems["u"], dtype), jnp.asarray(problems["v"], dtype)),
+    }
+
+
+def run_methods(table: dict, data: dict, n: int, repeats: int) -> tuple[dict, dict]:
+    """Each method of `table` that takes N = `n`, jitted and vmapped: {name: (rotations,
+    steps, first call s)} and {name: best time s}, the timing repeats interleaved."""
+    calls, results = {}, {}
+    for name, (solve, which, max_n) in table.items():
+        if n > max_n:
+            continue
+        fn = jax.jit(jax.vmap(solve))
+        start = time.perf_counter()
+        rotations, steps = block(fn(data[which]))
+        first = time.perf_counter() - start
+        calls[name] = (fn, (data[which],))
+        results[name] = (rotations, steps, first)
+    return results, best_times(calls, repeats=repeats)
+
+
+def method_rows(results: dict, times: dict, oracle: np.ndarray, n: int, dtype) -> list[dict]:
+    """One row per method run: time per fit and against the SVD's, global minima, steps."""
+    svd_time = times["closed-form SVD (JAX)"]
+    rows = []
+    for name, (rotations, steps, first) in results.items():
+        angle = rotation_angle(rotations, oracle)
+        steps = np.asarray(steps)
+        iterative = name != "closed-form SVD (JAX)"
+        rows.append(
+            {
+                "method": name,
+                "dtype": dtype.__name__,
+                "N": n,
+                "us_per_fit": times[name] / n * 1e6,
+                "x_svd": times[name] / svd_time,
+                "first_call_s": first,
+                "global_min_pct": 100 * float(np.mean(angle < angle_tolerance(dtype))),
+                "max_angle": float(np.max(angle)),
+                "steps_mean": float(np.mean(steps)) if iterative else None,
+                "steps_max": int(np.max(steps)) if iterative else None,
             }
-            calls, results = {}, {}
-            for name, (solve, which, max_n) in table.items():
-                if n > max_n:
-                    continue
-                fn = jax.jit(jax.vmap(solve))
-                start = time.perf_counter()
-                rotations, steps = block(fn(data[which]))
-                first = time.perf_counter() - start
-                calls[name] = (fn, (data[which],))
-                results[name] = (rotations, steps, first)
-            repeats = options.repeats or (7 if n <= 10_000 else 3)
-            times = best_times(calls, repeats=repeats)
-            svd_time = times["closed-form SVD (JAX)"]
-            for name, (rotations, steps, first) in results.items():
-                angle = rotation_angle(rotations, oracle)
-                steps = np.asarray(steps)
-                iterative = name != "closed-form SVD (JAX)"
-                rows.append(
-                    {
-                        "method": name,
-                        "dtype": dtype.__name__,
-                        "N": n,
-                        "us_per_fit": times[name] / n * 1e6,
-                        "x_svd": times[name] / svd_time,
-                        "first_call_s": first,
-                        "global_min_pct": 100 * float(np.mean(angle < angle_tolerance(dtype))),
-                        "max_angle": float(np.max(angle)),
-                        "steps_mean": float(np.mean(steps)) if iterative else None,
-                        "steps_max": int(np.max(steps)) if iterative else None,
-                    }
-                )
-            # The Python-loop baselines, on a subset, in float64 (their own precision).
-            if dtype == jnp.float64:
-                count = min(n, subset)
-                per_fit, rotations = scipy_loop(problems, count)
-                angle = rotation_angle(rotations, oracle[:count])
-                rows.append(
-                    {
-                        "method": f"scipy align_vectors loop ({count})",
-                        "dtype": "float64",
-                        "N": n,
-                        "us_per_fit": per_fit * 1e6,
-                        "x_svd": per_fit * n / svd_time,
-                        "global_min_pct": 100 * float(np.mean(angle < 1e-6)),
-                        "max_angle": float(np.max(angle)),
-                    }
-                )
-                count = min(n, manopt_subset)
-                manopt = pymanopt_loop(problems, count)
-                if isinstance(manopt, str):
-                    print(manopt)
-                else:
-                    per_fit, rotations, iterations = manopt
-                    angle = rotation_angle(rotations, oracle[:count])
-                    rows.append(
-                        {
-                            "method": f"pymanopt TrustRegions loop ({count})",
-                            "dtype": "float64",
-                            "N": n,
-                            "us_per_fit": per_fit * 1e6,
-                            "x_svd": per_fit * n / svd_time,
-                            "global_min_pct": 100 * float(np.mean(angle < 1e-6)),
-                            "max_angle": float(np.max(angle)),
-                            "steps_mean": float(np.mean(iterations)),
-                            "steps_max": int(np.max(iterations)),
-                        }
-                    )
-            print(f"  done {dtype.__name__} N={n}", flush=True)
+        )
+    return rows
 
-        # Compile time at one size, every JAX cache cleared before each measurement.
-        problems = wahba_problems(np.random.default_rng(options.seed), compile_n, PAIRS, NOISE)
-        data = {
-            "B": (jnp.asarray(problems["B"], dtype), jnp.asarray(problems["c"], dtype)),
-            "uv": (jnp.asarray(problems["u"], dtype), jnp.asarray(problems["v"], dtype)),
+
+def loop_rows(problems: dict, oracle: np.ndarray, n: int, svd_time: float, quick: bool) -> list[dict]:
+    """The Python-loop baselines (scipy, pymanopt) on a subset, in float64 (their own
+    precision), their time per fit scaled to N against the vmapped SVD's."""
+    rows = []
+    count = min(n, 200 if quick else 1000)
+    per_fit, rotations = scipy_loop(problems, count)
+    angle = rotation_angle(rotations, oracle[:count])
+    rows.append(
+        {
+            "method": f"scipy align_vectors loop ({count})",
+            "dtype": "float64",
+            "N": n,
+            "us_per_fit": per_fit * 1e6,
+            "x_svd": per_fit * n / svd_time,
+            "global_min_pct": 100 * float(np.mean(angle < 1e-6)),
+            "max_angle": float(np.max(angle)),
         }
-        for name, (solve, which, _) in table.items():
-            best = min(
-                (
-                    compile_times(lambda solve=solve: jax.vmap(solve), data[which])
-                    for _ in range(1 if options.quick else 2)
-                ),
-                key=lambda m: m["first_call_s"],
-            )
-            compile_rows.append({"method": name, "dtype": dtype.__name__, "N": compile_n, **best})
-
-    cold = min(cold_first_call(compile_n) for _ in range(1 if options.quick else 2))
-
-    columns = [
-        ("method", "method", ""),
-        ("dtype", "dtype", ""),
-        ("N", "N", "{:,}"),
-        ("us_per_fit", "µs/fit", "{:.2f}"),
-        ("x_svd", "×SVD", "{:.1f}"),
-        ("first_call_s", "1st call s", "{:.2f}"),
-        ("global_min_pct", "global %", "{:.2f}"),
-        ("max_angle", "max angle", "{:.1e}"),
-        ("steps_mean", "steps", "{:.2f}"),
-        ("steps_max", "max", "{}"),
-    ]
-    print()
-    print_table(rows, columns)
-    print()
-    print_table(
-        compile_rows,
-        [
-            ("method", "method", ""),
-            ("dtype", "dtype", ""),
-            ("N", "N", "{:,}"),
-            ("trace_lower_s", "trace+lower s", "{:.2f}"),
-            ("compile_s", "XLA compile s", "{:.2f}"),
-            ("first_call_s", "fresh 1st call s", "{:.2f}"),
-        ],
     )
+    count = min(n, 10 if quick else 50)
+    manopt = pymanopt_loop(problems, count)
+    if isinstance(manopt, str):
+        print(manopt)
+        return rows
+    per_fit, rotations, iterations = manopt
+    angle = rotation_angle(rotations, oracle[:count])
+    rows.append(
+        {
+            "method": f"pymanopt TrustRegions loop ({count})",
+            "dtype": "float64",
+            "N": n,
+            "us_per_fit": per_fit * 1e6,
+            "x_svd": per_fit * n / svd_time,
+            "global_min_pct": 100 * float(np.mean(angle < 1e-6)),
+            "max_angle": float(np.max(angle)),
+            "steps_mean": float(np.mean(iterations)),
+            "steps_max": int(np.max(iterations)),
+        }
+    )
+    return rows
+
+
+def size_rows(table: dict, n: int, dtype, options) -> list[dict]:
+    """The rows of one (dtype, N): the methods of `table`, and in float64 the loops."""
+    problems = wahba_problems(np.random.default_rng(options.seed), n, PAIRS, NOISE)
+    oracle = closed_form_numpy(problems["B"])
+    repeats = options.repeats or (7 if n <= 10_000 else 3)
+    results, times = run_methods(table, solver_inputs(problems, dtype), n, repeats)
+    rows = method_rows(results, times, oracle, n, dtype)
+    if dtype == jnp.float64:
+        rows += loop_rows(problems, oracle, n, times["closed-form SVD (JAX)"], options.quick)
+    return rows
+
+
+def compile_rows_for(table: dict, n: int, dtype, options) -> list[dict]:
+    """Compile time of every method of `table` at N = `n`, every JAX cache cleared
+    before each measurement (the best first call of 1, or 2 at full size)."""
+    data = solver_inputs(wahba_problems(np.random.default_rng(options.seed), n, PAIRS, NOISE), dtype)
+    rows = []
+    for name, (solve, which, _) in table.items():
+        best = min(
+            (compile_times(lambda solve=solve: jax.vmap(solve), data[which]) for _ in range(1 if options.quick else 2)),
+            key=lambda m: m["first_call_s"],
+        )
+        rows.append({"method": name, "dtype": dtype.__name__, "N": n, **best})
+    return rows
+
+
+COLUMNS = [
+    ("method", "method", ""),
+    ("dtype", "dtype", ""),
+    ("N", "N", "{:,}"),
+    ("us_per_fit", "µs/fit", "{:.2f}"),
+    ("x_svd", "×SVD", "{:.1f}"),
+    ("first_call_s", "1st call s", "{:.2f}"),
+    ("global_min_pct", "global %", "{:.2f}"),
+    ("max_angle", "max angle", "{:.1e}"),
+    ("steps_mean", "steps", "{:.2f}"),
+    ("steps_max", "max", "{}"),
+]
+COMPILE_COLUMNS = [
+    ("method", "method", ""),
+    ("dtype", "dtype", ""),
+    ("N", "N", "{:,}"),
+    ("trace_lower_s", "trace+lower s", "{:.2f}"),
+    ("compile_s", "XLA compile s", "{:.2f}"),
+    ("first_call_s", "fresh 1st call s", "{:.2f}"),
+]
+
+
+def print_tables(rows: list[dict], compile_rows: list[dict], compile_n: int, cold: float) -> None:
+    print()
+    print_table(rows, COLUMNS)
+    print()
+    print_table(compile_rows, COMPILE_COLUMNS)
     print(f"\ncold first call of the default f64 solve in a new process (N={compile_n:,}): {cold:.2f} s")
 
-    # The targets of issue 6, at N = 10⁴, float64, default solver.
+
+def targets_of(rows: list[dict], compile_rows: list[dict], cold: float, quick: bool) -> dict:
+    """The targets of issue 6, at N = 10⁴ (quick: 10³), float64, default solver; printed."""
+
     def find(method, n, dtype="float64"):
         return next(r for r in rows if r["method"] == method and r["N"] == n and r["dtype"] == dtype)
 
-    target_n = 10_000 if not options.quick else 1000
+    target_n = 10_000 if not quick else 1000
     default, bfgs = find(DEFAULT, target_n), find("optimistix BFGS, rotvec", target_n)
     default_compile = next(r for r in compile_rows if r["method"] == DEFAULT and r["dtype"] == "float64")
     targets = {
@@ -324,8 +340,10 @@ def main():
         f"  compile + first run {targets['fresh_first_call_s']:.2f} s fresh, {cold:.2f} s in a new process "
         f"(target ≤ 1.5)"
     )
-    write_json("wahba", options.quick, {"setup": info, "rows": rows, "compile": compile_rows, "targets": targets})
+    return targets
 
+
+def plot(rows: list[dict], info: dict, quick: bool) -> None:
     plt = figure()
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
     for ax, dtype in zip(axes, ("float64", "float32")):
@@ -338,7 +356,26 @@ def main():
     axes[0].set_ylabel("µs per fit (best of repeats)")
     axes[1].legend(fontsize=7, loc="upper right")
     fig.suptitle(info["machine"], fontsize=8)
-    save_figure(fig, "wahba", options.quick)
+    save_figure(fig, "wahba", quick)
+
+
+def main():
+    options = parse_args((__doc__ or "").partition("\n")[0])
+    sizes = [1, 100, 1000] if options.quick else [1, 100, 10_000, 100_000]
+    compile_n = 1000 if options.quick else 10_000
+    info = setup("wahba", pairs=PAIRS, noise=NOISE, sizes=sizes, start="identity", dtypes=["float64", "float32"])
+    rows, compile_rows = [], []
+    for dtype in (jnp.float64, jnp.float32):
+        table = methods(dtype)
+        for n in sizes:
+            rows += size_rows(table, n, dtype, options)
+            print(f"  done {dtype.__name__} N={n}", flush=True)
+        compile_rows += compile_rows_for(table, compile_n, dtype, options)
+    cold = min(cold_first_call(compile_n) for _ in range(1 if options.quick else 2))
+    print_tables(rows, compile_rows, compile_n, cold)
+    targets = targets_of(rows, compile_rows, cold, options.quick)
+    write_json("wahba", options.quick, {"setup": info, "rows": rows, "compile": compile_rows, "targets": targets})
+    plot(rows, info, options.quick)
 
 
 if __name__ == "__main__":
