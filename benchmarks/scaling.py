@@ -44,11 +44,9 @@ def memory_mb(compiled) -> dict:
     }
 
 
-def main():
-    options = parse_args((__doc__ or "").partition("\n")[0])
-    sizes = [1000, 10_000, 100_000] if options.quick else [1000, 10_000, 100_000, 1_000_000]
-    dtype = jnp.float64
-    info = setup("scaling", sizes=sizes, dtype="float64", objective="c - 2 tr(R^T B)", start="identity")
+def programs_for(dtype) -> dict:
+    """name → the program of the N problems' (B, c): the vmapped closed form, the vmapped
+    default solve, and `mj.batch_minimise` where it exists."""
 
     def solve(B, c):
         sol = mj.minimise(wahba_b_form, mj.SO3.identity(dtype=dtype), (B, c), throw=False)
@@ -65,57 +63,57 @@ def main():
     }
     if hasattr(mj, "batch_minimise"):
         programs["batch_minimise"] = batched
-    rows = []
-    for n in sizes:
-        problems = wahba_problems(np.random.default_rng(options.seed), n)
-        args = (jnp.asarray(problems["B"], dtype), jnp.asarray(problems["c"], dtype))
-        del problems
-        compiled = {name: jax.jit(fn).lower(*args).compile() for name, fn in programs.items()}
-        steps = {}
-        for name, program in compiled.items():
-            out = program(*args)
-            if isinstance(out, tuple):
-                steps[name] = np.asarray(out[1])
-        repeats = options.repeats or (7 if n <= 10_000 else 3)
-        times = best_times({name: (program, args) for name, program in compiled.items()}, repeats=repeats)
-        rss = peak_rss_mb()
-        for name in programs:
-            rows.append(
-                {
-                    "program": name,
-                    "N": n,
-                    "us_per_fit": times[name] / n * 1e6,
-                    "x_svd": times[name] / times["closed-form SVD (JAX)"],
-                    "steps_max": int(steps[name].max()) if name in steps else None,
-                    "steps_mean": float(steps[name].mean()) if name in steps else None,
-                    **memory_mb(compiled[name]),
-                    "peak_rss_mb": rss,
-                }
-            )
-        print(f"  done N={n:,}", flush=True)
-        del compiled, args
+    return programs
 
-    print()
-    print_table(
-        rows,
-        [
-            ("program", "program", ""),
-            ("N", "N", "{:,}"),
-            ("us_per_fit", "µs/fit", "{:.2f}"),
-            ("x_svd", "×SVD", "{:.2f}"),
-            ("steps_mean", "steps", "{:.2f}"),
-            ("steps_max", "max", "{}"),
-            ("argument_mb", "args MB", "{:.1f}"),
-            ("temp_mb", "temp MB", "{:.1f}"),
-            ("output_mb", "out MB", "{:.1f}"),
-            ("peak_rss_mb", "peak RSS MB", "{:.0f}"),
-        ],
-    )
-    write_json("scaling", options.quick, {"setup": info, "rows": rows})
 
+def size_rows(programs: dict, n: int, dtype, options) -> list[dict]:
+    """The rows of one N: each program compiled, run once for its steps, timed (the
+    repeats interleaved), its XLA buffers, and the peak RSS after them all."""
+    problems = wahba_problems(np.random.default_rng(options.seed), n)
+    args = (jnp.asarray(problems["B"], dtype), jnp.asarray(problems["c"], dtype))
+    del problems
+    compiled = {name: jax.jit(fn).lower(*args).compile() for name, fn in programs.items()}
+    steps = {}
+    for name, program in compiled.items():
+        out = program(*args)
+        if isinstance(out, tuple):
+            steps[name] = np.asarray(out[1])
+    repeats = options.repeats or (7 if n <= 10_000 else 3)
+    times = best_times({name: (program, args) for name, program in compiled.items()}, repeats=repeats)
+    rss = peak_rss_mb()
+    return [
+        {
+            "program": name,
+            "N": n,
+            "us_per_fit": times[name] / n * 1e6,
+            "x_svd": times[name] / times["closed-form SVD (JAX)"],
+            "steps_max": int(steps[name].max()) if name in steps else None,
+            "steps_mean": float(steps[name].mean()) if name in steps else None,
+            **memory_mb(compiled[name]),
+            "peak_rss_mb": rss,
+        }
+        for name in programs
+    ]
+
+
+COLUMNS = [
+    ("program", "program", ""),
+    ("N", "N", "{:,}"),
+    ("us_per_fit", "µs/fit", "{:.2f}"),
+    ("x_svd", "×SVD", "{:.2f}"),
+    ("steps_mean", "steps", "{:.2f}"),
+    ("steps_max", "max", "{}"),
+    ("argument_mb", "args MB", "{:.1f}"),
+    ("temp_mb", "temp MB", "{:.1f}"),
+    ("output_mb", "out MB", "{:.1f}"),
+    ("peak_rss_mb", "peak RSS MB", "{:.0f}"),
+]
+
+
+def plot(rows: list[dict], names, info: dict, quick: bool) -> None:
     plt = figure()
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
-    for name in programs:
+    for name in names:
         picked = [r for r in rows if r["program"] == name]
         ax.loglog([r["N"] for r in picked], [r["us_per_fit"] for r in picked], "o-", label=name)
         if "temp_mb" in picked[0]:
@@ -133,7 +131,23 @@ def main():
     bx.set_ylabel("XLA buffers: arguments + temporaries + outputs (MB)")
     bx.grid(True, which="both", alpha=0.3)
     fig.suptitle(f"Wahba scaling, float64 — {info['machine']}", fontsize=9)
-    save_figure(fig, "scaling", options.quick)
+    save_figure(fig, "scaling", quick)
+
+
+def main():
+    options = parse_args((__doc__ or "").partition("\n")[0])
+    sizes = [1000, 10_000, 100_000] if options.quick else [1000, 10_000, 100_000, 1_000_000]
+    dtype = jnp.float64
+    info = setup("scaling", sizes=sizes, dtype="float64", objective="c - 2 tr(R^T B)", start="identity")
+    programs = programs_for(dtype)
+    rows = []
+    for n in sizes:
+        rows += size_rows(programs, n, dtype, options)
+        print(f"  done N={n:,}", flush=True)
+    print()
+    print_table(rows, COLUMNS)
+    write_json("scaling", options.quick, {"setup": info, "rows": rows})
+    plot(rows, list(programs), info, options.quick)
 
 
 if __name__ == "__main__":
