@@ -72,25 +72,20 @@ def estimate_order(norms: np.ndarray) -> float:
     return float(best)
 
 
-def main():
-    options = parse_args((__doc__ or "").partition("\n")[0])
-    n = 20 if options.quick else 200
-    dtype = jnp.float64
-    info = setup("convergence", N=n, pairs=20, noise=0.01, steps=STEPS, dtype="float64", floor=FLOOR)
-    problems = wahba_problems(np.random.default_rng(options.seed), n)
-    oracle = closed_form_numpy(problems["B"])
-    args = (jnp.asarray(problems["u"], dtype), jnp.asarray(problems["v"], dtype))
-    y0 = mj.SO3.identity(dtype=dtype)
+SOLVERS = {
+    "Newton (trust region)": (mj.Newton(), half_sum_squares),
+    "Newton(pure=True)": (mj.Newton(pure=True), half_sum_squares),
+    # The least-squares solvers take the residuals u − R v of the same objective.
+    "GaussNewton": (mj.GaussNewton(), wahba_residuals),
+    "LevenbergMarquardt": (mj.LevenbergMarquardt(), wahba_residuals),
+}
 
-    solvers = {
-        "Newton (trust region)": (mj.Newton(), half_sum_squares),
-        "Newton(pure=True)": (mj.Newton(pure=True), half_sum_squares),
-        # The least-squares solvers take the residuals u − R v of the same objective.
-        "GaussNewton": (mj.GaussNewton(), wahba_residuals),
-        "LevenbergMarquardt": (mj.LevenbergMarquardt(), wahba_residuals),
-    }
+
+def run_histories(args, y0) -> tuple[dict, dict]:
+    """{name: ‖g‖ per step (N, steps)} and {name: final rotation matrices (N, 3, 3)}:
+    the chart solvers for STEPS steps, chart gradient descent for 2·STEPS."""
     histories, finals = {}, {}
-    for name, (solver, fn) in solvers.items():
+    for name, (solver, fn) in SOLVERS.items():
         run = jax.jit(jax.vmap(lambda a, solver=solver, fn=fn: chart_solver_history(solver, fn, y0, a, STEPS)))
         y, norms = run(args)
         histories[name], finals[name] = np.asarray(norms), np.asarray(y.as_matrix())
@@ -101,7 +96,12 @@ def main():
 
     y, norms = jax.jit(jax.vmap(descent))(args)
     histories["chart gradient descent"], finals["chart gradient descent"] = np.asarray(norms), np.asarray(y.as_matrix())
+    return histories, finals
 
+
+def order_rows(histories: dict, finals: dict, oracle: np.ndarray) -> list[dict]:
+    """Per solver: the estimated order (median, 10 and 90 %), the steps to ‖g‖ < 1e-8,
+    and the rate of global minima against the closed form."""
     rows = []
     for name, norms in histories.items():
         orders = np.array([estimate_order(h) for h in norms])
@@ -120,27 +120,22 @@ def main():
                 "global_min_pct": 100 * float(np.mean(angle < 1e-6)),
             }
         )
-    print()
-    print_table(
-        rows,
-        [
-            ("solver", "solver", ""),
-            ("order_median", "order (median)", "{:.2f}"),
-            ("order_p10", "p10", "{:.2f}"),
-            ("order_p90", "p90", "{:.2f}"),
-            ("reached_1e-8_pct", "|g|<1e-8 %", "{:.1f}"),
-            ("steps_to_1e-8_mean", "steps to 1e-8", "{:.2f}"),
-            ("steps_to_1e-8_max", "max", "{}"),
-            ("global_min_pct", "global min %", "{:.1f}"),
-        ],
-    )
-    medians = {name: np.nanmedian(np.where(h > 0, h, np.nan), axis=0) for name, h in histories.items()}
-    write_json(
-        "convergence",
-        options.quick,
-        {"setup": info, "rows": rows, "median_grad_norm": {k: v.tolist() for k, v in medians.items()}},
-    )
+    return rows
 
+
+COLUMNS = [
+    ("solver", "solver", ""),
+    ("order_median", "order (median)", "{:.2f}"),
+    ("order_p10", "p10", "{:.2f}"),
+    ("order_p90", "p90", "{:.2f}"),
+    ("reached_1e-8_pct", "|g|<1e-8 %", "{:.1f}"),
+    ("steps_to_1e-8_mean", "steps to 1e-8", "{:.2f}"),
+    ("steps_to_1e-8_max", "max", "{}"),
+    ("global_min_pct", "global min %", "{:.1f}"),
+]
+
+
+def plot(histories: dict, n: int, quick: bool) -> None:
     plt = figure()
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     for name, h in histories.items():
@@ -157,7 +152,27 @@ def main():
     ax.set_title(f"Wahba ½Σ|u − Rv|², N={n}, float64, from the identity", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    save_figure(fig, "convergence", options.quick)
+    save_figure(fig, "convergence", quick)
+
+
+def main():
+    options = parse_args((__doc__ or "").partition("\n")[0])
+    n = 20 if options.quick else 200
+    dtype = jnp.float64
+    info = setup("convergence", N=n, pairs=20, noise=0.01, steps=STEPS, dtype="float64", floor=FLOOR)
+    problems = wahba_problems(np.random.default_rng(options.seed), n)
+    args = (jnp.asarray(problems["u"], dtype), jnp.asarray(problems["v"], dtype))
+    histories, finals = run_histories(args, mj.SO3.identity(dtype=dtype))
+    rows = order_rows(histories, finals, closed_form_numpy(problems["B"]))
+    print()
+    print_table(rows, COLUMNS)
+    medians = {name: np.nanmedian(np.where(h > 0, h, np.nan), axis=0) for name, h in histories.items()}
+    write_json(
+        "convergence",
+        options.quick,
+        {"setup": info, "rows": rows, "median_grad_norm": {k: v.tolist() for k, v in medians.items()}},
+    )
+    plot(histories, n, options.quick)
 
 
 if __name__ == "__main__":
