@@ -83,12 +83,8 @@ def hlo_size(fn, *args) -> dict:
     }
 
 
-def main():
-    options = parse_args((__doc__ or "").partition("\n")[0])
-    n = 100
-    repeats = options.repeats or (1 if options.quick else 3)
-    info = setup("compile", N=n, repeats=repeats)
-    problems = wahba_problems(np.random.default_rng(options.seed), n)
+def cases_for(problems: dict, quick: bool) -> list[tuple]:
+    """(name, function of one problem, data, vmapped) per variant; quick: the first five."""
 
     def data(dtype, which="B"):
         if which == "B":
@@ -97,7 +93,6 @@ def main():
 
     f64, f32 = jnp.float64, jnp.float32
     cases = [
-        # (name, function of one problem, data, vmapped)
         ("default (f64, B-form, vmap)", default_solve(wahba_b_form, f64), data(f64), True),
         ("float32", default_solve(wahba_b_form, f32), data(f32), True),
         ("no vmap (one problem)", default_solve(wahba_b_form, f64), jax.tree.map(lambda x: x[0], data(f64)), False),
@@ -120,8 +115,12 @@ def main():
         ),
         ("SE3 (tangent dim 6)", manifold_solve(lambda d: mj.SE3.identity(dtype=d), pose_cost), data(f64, "uv"), True),
     ]
-    if options.quick:
-        cases = cases[:5]
+    return cases[:5] if quick else cases
+
+
+def case_rows(cases: list[tuple], repeats: int) -> list[dict]:
+    """Per case: the best (by first call) of `repeats` compile measurements, and the
+    sizes of its module."""
     # One discarded measurement first: the first trace in a process also pays one-off
     # costs (lazy imports, JAX's own first-use set-up) that clear_caches does not undo.
     compile_times(lambda: jax.vmap(cases[0][1]), cases[0][2])
@@ -133,24 +132,21 @@ def main():
         sizes = hlo_size(make(), args)
         rows.append({"case": name, **best, **sizes})
         print(f"  {name}: {best}", flush=True)
+    return rows
 
-    cold = [cold_first_call(n) for _ in range(1 if options.quick else 2)]
-    print()
-    print_table(
-        rows,
-        [
-            ("case", "case", ""),
-            ("trace_lower_s", "trace+lower s", "{:.2f}"),
-            ("compile_s", "XLA compile s", "{:.2f}"),
-            ("first_call_s", "fresh 1st call s", "{:.2f}"),
-            ("stablehlo_lines", "StableHLO lines", "{:,}"),
-            ("hlo_instructions", "HLO instrs", "{:,}"),
-            ("syevd_calls", "syevd", "{}"),
-        ],
-    )
-    print(f"\ncold first call of the default solve in a new process (N={n}): {min(cold):.2f} s (target ≤ 1.5 s)")
-    write_json("compile", options.quick, {"setup": info, "rows": rows, "cold_first_call_s": cold})
 
+COLUMNS = [
+    ("case", "case", ""),
+    ("trace_lower_s", "trace+lower s", "{:.2f}"),
+    ("compile_s", "XLA compile s", "{:.2f}"),
+    ("first_call_s", "fresh 1st call s", "{:.2f}"),
+    ("stablehlo_lines", "StableHLO lines", "{:,}"),
+    ("hlo_instructions", "HLO instrs", "{:,}"),
+    ("syevd_calls", "syevd", "{}"),
+]
+
+
+def plot(rows: list[dict], n: int, info: dict, quick: bool) -> None:
     plt = figure()
     fig, ax = plt.subplots(figsize=(8, 0.35 * len(rows) + 1.5))
     names = [r["case"] for r in rows][::-1]
@@ -162,7 +158,22 @@ def main():
     ax.set_xlabel("seconds (caches cleared, best of repeats)")
     ax.set_title(f"compile time of jit(vmap(minimise)), Wahba N={n}\n{info['machine']}", fontsize=9)
     ax.legend(fontsize=8)
-    save_figure(fig, "compile", options.quick)
+    save_figure(fig, "compile", quick)
+
+
+def main():
+    options = parse_args((__doc__ or "").partition("\n")[0])
+    n = 100
+    repeats = options.repeats or (1 if options.quick else 3)
+    info = setup("compile", N=n, repeats=repeats)
+    problems = wahba_problems(np.random.default_rng(options.seed), n)
+    rows = case_rows(cases_for(problems, options.quick), repeats)
+    cold = [cold_first_call(n) for _ in range(1 if options.quick else 2)]
+    print()
+    print_table(rows, COLUMNS)
+    print(f"\ncold first call of the default solve in a new process (N={n}): {min(cold):.2f} s (target ≤ 1.5 s)")
+    write_json("compile", options.quick, {"setup": info, "rows": rows, "cold_first_call_s": cold})
+    plot(rows, n, info, options.quick)
 
 
 if __name__ == "__main__":
