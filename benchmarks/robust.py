@@ -260,74 +260,60 @@ def run_solvers(methods: dict, args, options) -> tuple[dict, dict]:
     return results, best_times(calls, repeats=options.repeats or 3)
 
 
-def main():
-    options = parse_args((__doc__ or "").partition("\n")[0])
-    # Smaller than wahba.py's 10⁴: the slowest solvers here take milliseconds per fit.
-    n = 500 if options.quick else 2000
-    dtype = jnp.float64
-    info = setup(
-        "robust",
-        N=n,
-        pairs=PAIRS,
-        noise=NOISE,
-        outliers=OUTLIERS,
-        sigma=SIGMA,
-        delta=DELTA,
-        dtype="float64",
-        start="identity",
-    )
+def objective_values(cost, results: dict, args) -> dict:
+    """{name: each problem's objective value at the method's answer}, in float64 JAX,
+    for the "best found" comparison."""
+    value = jax.jit(jax.vmap(lambda R, a: cost(mj.SO3.from_matrix(R, project=True), a)))
+    return {name: np.asarray(value(jnp.asarray(res[0]), args)) for name, res in results.items()}
+
+
+def objective_rows(objective: str, n: int, dtype, options) -> list[dict]:
+    """The rows of one of OBJECTIVES: every solver's time, success against R_true, rate
+    of the best value found, steps, and time against mj Newton's."""
+    cost, kind, maximise = OBJECTIVES[objective]
+    data = problems(np.random.default_rng(options.seed), n, kind)
+    args = (jnp.asarray(data["u"], dtype), jnp.asarray(data["v"], dtype))
+    results, times = run_solvers(solvers(cost, maximise, dtype), args, options)
+    values = objective_values(cost, results, args)
+    stacked = np.stack(list(values.values()))
+    best = stacked.max(0) if maximise else stacked.min(0)
     rows = []
-    for objective, (cost, kind, maximise) in OBJECTIVES.items():
-        data = problems(np.random.default_rng(options.seed), n, kind)
-        args = (jnp.asarray(data["u"], dtype), jnp.asarray(data["v"], dtype))
-        results, times = run_solvers(solvers(cost, maximise, dtype), args, options)
-        # Objective values in float64 numpy-free JAX, for the "best found" comparison.
-        value = jax.jit(jax.vmap(lambda R, a: cost(mj.SO3.from_matrix(R, project=True), a)))
-        values = {name: np.asarray(value(jnp.asarray(res[0]), args)) for name, res in results.items()}
-        stacked = np.stack(list(values.values()))
-        best = stacked.max(0) if maximise else stacked.min(0)
-        for name, (rotations, steps, first) in results.items():
-            gap = (best - values[name]) if maximise else (values[name] - best)
-            angle = rotation_angle(rotations, data["rotation"])
-            rows.append(
-                {
-                    "objective": objective,
-                    "method": name,
-                    "N": n,
-                    "us_per_fit": times[name] / n * 1e6,
-                    "first_call_s": first,
-                    "success_pct": 100 * float(np.mean(angle < 0.05)),
-                    "best_pct": 100 * float(np.mean(gap <= 1e-9 * np.maximum(1, np.abs(best)))),
-                    "steps_mean": float(np.mean(steps)),
-                    "steps_max": int(np.max(steps)),
-                }
-            )
-        newton_time = next(r["us_per_fit"] for r in rows if r["objective"] == objective and r["method"] == "mj Newton")
-        for r in rows:
-            if r["objective"] == objective:
-                r["x_newton"] = r["us_per_fit"] / newton_time
-        print(f"  done {objective}", flush=True)
-    rows += similarity_rows(options, n, dtype)
-    print("  done similarity", flush=True)
-    rows += loss_rows(options, n, dtype)  # mj.losses and GNC against BFGS: _robust_losses.py
+    for name, (rotations, steps, first) in results.items():
+        gap = (best - values[name]) if maximise else (values[name] - best)
+        angle = rotation_angle(rotations, data["rotation"])
+        rows.append(
+            {
+                "objective": objective,
+                "method": name,
+                "N": n,
+                "us_per_fit": times[name] / n * 1e6,
+                "first_call_s": first,
+                "success_pct": 100 * float(np.mean(angle < 0.05)),
+                "best_pct": 100 * float(np.mean(gap <= 1e-9 * np.maximum(1, np.abs(best)))),
+                "steps_mean": float(np.mean(steps)),
+                "steps_max": int(np.max(steps)),
+            }
+        )
+    newton_time = next(r["us_per_fit"] for r in rows if r["method"] == "mj Newton")
+    for r in rows:
+        r["x_newton"] = r["us_per_fit"] / newton_time
+    return rows
 
-    print()
-    print_table(
-        rows,
-        [
-            ("objective", "objective", ""),
-            ("method", "method", ""),
-            ("us_per_fit", "µs/fit", "{:.2f}"),
-            ("x_newton", "×mj Newton", "{:.2f}"),
-            ("first_call_s", "1st call s", "{:.2f}"),
-            ("success_pct", "near truth %", "{:.2f}"),
-            ("best_pct", "best value %", "{:.2f}"),
-            ("steps_mean", "steps", "{:.2f}"),
-            ("steps_max", "max", "{}"),
-        ],
-    )
-    write_json("robust", options.quick, {"setup": info, "rows": rows})
 
+COLUMNS = [
+    ("objective", "objective", ""),
+    ("method", "method", ""),
+    ("us_per_fit", "µs/fit", "{:.2f}"),
+    ("x_newton", "×mj Newton", "{:.2f}"),
+    ("first_call_s", "1st call s", "{:.2f}"),
+    ("success_pct", "near truth %", "{:.2f}"),
+    ("best_pct", "best value %", "{:.2f}"),
+    ("steps_mean", "steps", "{:.2f}"),
+    ("steps_max", "max", "{}"),
+]
+
+
+def plot(rows: list[dict], n: int, info: dict, quick: bool) -> None:
     plt = figure()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     objectives = list(dict.fromkeys(r["objective"] for r in rows))
@@ -347,7 +333,36 @@ def main():
     axes[1].set_ylabel("% within 0.05 rad of R_true")
     axes[1].legend(fontsize=8)
     fig.suptitle(f"robust / eq. 5 fits, N={n}, float64 — {info['machine']}", fontsize=9)
-    save_figure(fig, "robust", options.quick)
+    save_figure(fig, "robust", quick)
+
+
+def main():
+    options = parse_args((__doc__ or "").partition("\n")[0])
+    # Smaller than wahba.py's 10⁴: the slowest solvers here take milliseconds per fit.
+    n = 500 if options.quick else 2000
+    dtype = jnp.float64
+    info = setup(
+        "robust",
+        N=n,
+        pairs=PAIRS,
+        noise=NOISE,
+        outliers=OUTLIERS,
+        sigma=SIGMA,
+        delta=DELTA,
+        dtype="float64",
+        start="identity",
+    )
+    rows = []
+    for objective in OBJECTIVES:
+        rows += objective_rows(objective, n, dtype, options)
+        print(f"  done {objective}", flush=True)
+    rows += similarity_rows(options, n, dtype)
+    print("  done similarity", flush=True)
+    rows += loss_rows(options, n, dtype)  # mj.losses and GNC against BFGS: _robust_losses.py
+    print()
+    print_table(rows, COLUMNS)
+    write_json("robust", options.quick, {"setup": info, "rows": rows})
+    plot(rows, n, info, options.quick)
 
 
 if __name__ == "__main__":
