@@ -138,37 +138,68 @@ def methods_for(
     methods; `closed(args_one) -> y` the closed form of one problem in JAX."""
     to_point, x0 = flat
     minimised = _negated(cost) if maximise else cost
-    methods = {}
-    if maximise:
-        methods["mj maximise (vmap)"] = Method(
-            "mj", jax.jit(jax.vmap(lambda y, a: _unpack(mj.maximise(cost, y, a, throw=False)))), (y0, args)
-        )
-    else:
-        methods["mj batch_minimise"] = Method("mj", lambda y, a: _unpack(mj.batch_minimise(cost, y, a)), (y0, args))
-        if compress and "compress" in inspect.signature(mj.batch_minimise).parameters:
-            for flag in (True, False):
-                methods[f"mj batch_minimise, compress={flag}"] = Method(
-                    "mj", lambda y, a, flag=flag: _unpack(mj.batch_minimise(cost, y, a, compress=flag)), (y0, args)
-                )
+    methods = _minimisers(cost, y0, args, maximise=maximise, compress=compress)
     if residual is not None:
-        name = "mj least_squares (LM)" if loss is None else f"mj least_squares + {type(loss).__name__}"
-        methods[name] = Method(
+        methods |= _least_squares_methods(residual, loss, y0, args)
+    methods["optimistix BFGS"] = Method("peer", jax.jit(jax.vmap(_bfgs(minimised, to_point))), (x0, args))
+    if residual is not None:
+        methods["optimistix LM" + ("" if loss is None else ", √ρ residuals")] = Method(
+            "peer", jax.jit(jax.vmap(_lm(residual, loss, to_point))), (x0, args)
+        )
+    methods["chart gradient descent"] = Method("peer", jax.jit(jax.vmap(_descent(minimised))), (y0, args))
+    if closed is not None:
+        methods["closed form (JAX)"] = Method(
+            "closed form", jax.jit(jax.vmap(lambda a: (closed(a), None, None))), (args,)
+        )
+    return methods
+
+
+def _minimisers(cost: Callable, y0, args, *, maximise: bool, compress: bool) -> dict[str, Method]:
+    """The library's entry point: `mj.maximise` vmapped, or `mj.batch_minimise` as it
+    comes (with `compress`, also compress=True and compress=False, where the keyword exists)."""
+    if maximise:
+        return {
+            "mj maximise (vmap)": Method(
+                "mj", jax.jit(jax.vmap(lambda y, a: _unpack(mj.maximise(cost, y, a, throw=False)))), (y0, args)
+            )
+        }
+    methods = {"mj batch_minimise": Method("mj", lambda y, a: _unpack(mj.batch_minimise(cost, y, a)), (y0, args))}
+    if compress and "compress" in inspect.signature(mj.batch_minimise).parameters:
+        for flag in (True, False):
+            methods[f"mj batch_minimise, compress={flag}"] = Method(
+                "mj", lambda y, a, flag=flag: _unpack(mj.batch_minimise(cost, y, a, compress=flag)), (y0, args)
+            )
+    return methods
+
+
+def _least_squares_methods(residual: Callable, loss, y0, args) -> dict[str, Method]:
+    """`mj.least_squares` (Levenberg–Marquardt) vmapped, with `loss` if robust, and
+    graduated (GNC) for Geman–McClure."""
+    name = "mj least_squares (LM)" if loss is None else f"mj least_squares + {type(loss).__name__}"
+    methods = {
+        name: Method(
             "mj",
             jax.jit(jax.vmap(lambda y, a: _unpack(mj.least_squares(residual, y, a, loss=loss, throw=False)))),
             (y0, args),
         )
-        if isinstance(loss, L.GemanMcClure):
-            methods["mj GNC-GM (graduated)"] = Method(
-                "mj",
-                jax.jit(
-                    jax.vmap(
-                        lambda y, a: _unpack(
-                            mj.least_squares(residual, y, a, loss=loss, graduated=True, throw=False), graduated=True
-                        )
+    }
+    if isinstance(loss, L.GemanMcClure):
+        methods["mj GNC-GM (graduated)"] = Method(
+            "mj",
+            jax.jit(
+                jax.vmap(
+                    lambda y, a: _unpack(
+                        mj.least_squares(residual, y, a, loss=loss, graduated=True, throw=False), graduated=True
                     )
-                ),
-                (y0, args),
-            )
+                )
+            ),
+            (y0, args),
+        )
+    return methods
+
+
+def _bfgs(minimised: Callable, to_point: Callable) -> Callable:
+    """optimistix BFGS on the flat parameterisation x ↦ to_point(x), for one problem."""
 
     def bfgs(x, a):
         if to_point is mj.SO3.exp:  # wahba.py's baseline, as it is
@@ -178,36 +209,37 @@ def methods_for(
         sol = optx.minimise(lambda x, a: minimised(to_point(x), a), solver, x, a, max_steps=MAX_STEPS, throw=False)
         return to_point(sol.value), sol.stats["num_steps"], sol.result == SUCCESSFUL
 
-    methods["optimistix BFGS"] = Method("peer", jax.jit(jax.vmap(bfgs)), (x0, args))
-    if residual is not None:
-        # With a robust loss, LM on the blocks' √ρ(|rᵢ|²): the same cost ½Σρ as a sum of squares.
-        flat_residual = (
-            (lambda y, a: residual(y, a))
-            if loss is None
-            else (lambda y, a: jnp.sqrt(loss(L.squared_norms(residual(y, a)))))
-        )
+    return bfgs
 
-        def lm(x, a):
-            solver = optx.LevenbergMarquardt(rtol=PEER_TOL, atol=PEER_TOL)
-            sol = optx.least_squares(
-                lambda x, a: flat_residual(to_point(x), a), solver, x, a, max_steps=MAX_STEPS, throw=False
-            )
-            return to_point(sol.value), sol.stats["num_steps"], sol.result == SUCCESSFUL
 
-        methods["optimistix LM" + ("" if loss is None else ", √ρ residuals")] = Method(
-            "peer", jax.jit(jax.vmap(lm)), (x0, args)
+def _lm(residual: Callable, loss, to_point: Callable) -> Callable:
+    """optimistix LevenbergMarquardt on the flat parameterisation, for one problem."""
+    # With a robust loss, LM on the blocks' √ρ(|rᵢ|²): the same cost ½Σρ as a sum of squares.
+    flat_residual = (
+        (lambda y, a: residual(y, a))
+        if loss is None
+        else (lambda y, a: jnp.sqrt(loss(L.squared_norms(residual(y, a)))))
+    )
+
+    def lm(x, a):
+        solver = optx.LevenbergMarquardt(rtol=PEER_TOL, atol=PEER_TOL)
+        sol = optx.least_squares(
+            lambda x, a: flat_residual(to_point(x), a), solver, x, a, max_steps=MAX_STEPS, throw=False
         )
+        return to_point(sol.value), sol.stats["num_steps"], sol.result == SUCCESSFUL
+
+    return lm
+
+
+def _descent(minimised: Callable) -> Callable:
+    """Chart gradient descent (`_common.gradient_descent`), for one problem; its flag:
+    stopped before its cap."""
 
     def descent(y, a):
         y, steps, _ = gradient_descent(minimised, y, a, tol=GD_TOL, max_steps=GD_MAX_STEPS)
         return y, steps, steps < GD_MAX_STEPS
 
-    methods["chart gradient descent"] = Method("peer", jax.jit(jax.vmap(descent)), (y0, args))
-    if closed is not None:
-        methods["closed form (JAX)"] = Method(
-            "closed form", jax.jit(jax.vmap(lambda a: (closed(a), None, None))), (args,)
-        )
-    return methods
+    return descent
 
 
 def sum_of_squares(residual: Callable) -> Callable:
