@@ -210,44 +210,10 @@ def _gtsam(problem: dict):
         import gtsam
     except ImportError:
         return {"skipped": "gtsam is not installed (pip install gtsam)"}
-    import jax.numpy as jnp
-    import numpy as np
 
-    import manifold_jax as mj
-
-    start = problem["start"]
     initial = gtsam.Values()
-    if problem["kind"] == "rotations":
-        graph = problem["graph"]
-        factors = gtsam.NonlinearFactorGraph()
-        i, j = np.asarray(graph.i), np.asarray(graph.j)
-        wxyz, weights = np.asarray(graph.rotations.wxyz), np.asarray(graph.weights)
-        for a, b, q, w in zip(i.tolist(), j.tolist(), wxyz, weights.tolist()):
-            if w > 0:  # a zero weight contributes nothing (and is no valid precision)
-                noise = gtsam.noiseModel.Isotropic.Precision(3, w)
-                factors.add(gtsam.BetweenFactorRot3(a, b, gtsam.Rot3.Quaternion(*q), noise))
-        keys = list(range(graph.num_nodes))
-        for key, q in zip(keys, np.asarray(start.wxyz)):
-            initial.insert(key, gtsam.Rot3.Quaternion(*q))
-        prior = gtsam.PriorFactorRot3(0, initial.atRot3(0), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6))
-
-        def to_mj(values) -> mj.AbstractManifold:
-            return mj.SO3(
-                jnp.asarray(np.stack([values.atRot3(k).toQuaternion().coeffs() for k in keys])[:, [3, 0, 1, 2]])
-            )
-    else:
-        factors, _ = gtsam.readG2o(str(problem["path"]), True)
-        keys = problem["ids"].tolist()
-        for key, q, t in zip(keys, np.asarray(start.rotation.wxyz), np.asarray(start.translation)):
-            initial.insert(key, gtsam.Pose3(gtsam.Rot3.Quaternion(*q), t))
-        # The gauge: a prior on the first pose at its initial value.
-        prior = gtsam.PriorFactorPose3(keys[0], initial.atPose3(keys[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6))
-
-        def to_mj(values) -> mj.AbstractManifold:
-            poses = [values.atPose3(k) for k in keys]
-            wxyz = np.stack([p.rotation().toQuaternion().coeffs() for p in poses])[:, [3, 0, 1, 2]]
-            return mj.SE3(mj.SO3(jnp.asarray(wxyz)), jnp.asarray(np.stack([p.translation() for p in poses])))
-
+    build = _gtsam_rotation_graph if problem["kind"] == "rotations" else _gtsam_pose_graph
+    factors, prior, to_mj = build(gtsam, problem, initial)
     gtsam_initial_error = float(factors.error(initial))
     factors.add(prior)
     parameters = gtsam.LevenbergMarquardtParams()
@@ -268,6 +234,58 @@ def _gtsam(problem: dict):
     return run
 
 
+def _gtsam_rotation_graph(gtsam, problem: dict, initial):
+    """Rotation averaging as GTSAM factors: a BetweenFactorRot3 per weighted edge, the
+    start inserted into `initial`, the gauge prior on rotation 0, and the map from GTSAM's
+    values back to an `mj.SO3`."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import manifold_jax as mj
+
+    graph = problem["graph"]
+    factors = gtsam.NonlinearFactorGraph()
+    i, j = np.asarray(graph.i), np.asarray(graph.j)
+    wxyz, weights = np.asarray(graph.rotations.wxyz), np.asarray(graph.weights)
+    for a, b, q, w in zip(i.tolist(), j.tolist(), wxyz, weights.tolist()):
+        if w > 0:  # a zero weight contributes nothing (and is no valid precision)
+            noise = gtsam.noiseModel.Isotropic.Precision(3, w)
+            factors.add(gtsam.BetweenFactorRot3(a, b, gtsam.Rot3.Quaternion(*q), noise))
+    keys = list(range(graph.num_nodes))
+    for key, q in zip(keys, np.asarray(problem["start"].wxyz)):
+        initial.insert(key, gtsam.Rot3.Quaternion(*q))
+    prior = gtsam.PriorFactorRot3(0, initial.atRot3(0), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6))
+
+    def to_mj(values) -> mj.AbstractManifold:
+        return mj.SO3(jnp.asarray(np.stack([values.atRot3(k).toQuaternion().coeffs() for k in keys])[:, [3, 0, 1, 2]]))
+
+    return factors, prior, to_mj
+
+
+def _gtsam_pose_graph(gtsam, problem: dict, initial):
+    """The pose graph as GTSAM reads the g2o file, the start inserted into `initial`, the
+    gauge prior on the first pose at its initial value, and the map from GTSAM's values
+    back to an `mj.SE3`."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import manifold_jax as mj
+
+    start = problem["start"]
+    factors, _ = gtsam.readG2o(str(problem["path"]), True)
+    keys = problem["ids"].tolist()
+    for key, q, t in zip(keys, np.asarray(start.rotation.wxyz), np.asarray(start.translation)):
+        initial.insert(key, gtsam.Pose3(gtsam.Rot3.Quaternion(*q), t))
+    prior = gtsam.PriorFactorPose3(keys[0], initial.atPose3(keys[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6))
+
+    def to_mj(values) -> mj.AbstractManifold:
+        poses = [values.atPose3(k) for k in keys]
+        wxyz = np.stack([p.rotation().toQuaternion().coeffs() for p in poses])[:, [3, 0, 1, 2]]
+        return mj.SE3(mj.SO3(jnp.asarray(wxyz)), jnp.asarray(np.stack([p.translation() for p in poses])))
+
+    return factors, prior, to_mj
+
+
 # -- scipy least_squares with a sparse Jacobian -------------------------------------------------
 
 
@@ -280,12 +298,10 @@ def _scipy(problem: dict):
     import scipy.optimize
     import scipy.sparse
 
-    import manifold_jax as mj
-    from manifold_jax.objectives import PoseGraph, pose_graph_residuals
+    from manifold_jax.objectives import pose_graph_residuals
 
     start, graph = problem["start"], problem["graph"]
     k, m = graph.num_nodes, graph.i.shape[0]
-    i, j = np.asarray(graph.i), np.asarray(graph.j)
 
     # Variables: the product chart at the start, x = (ξ_k), poses = start.retract(x); each
     # edge's 6 residuals depend on its two endpoints' 12 variables only, so the Jacobian
@@ -294,37 +310,8 @@ def _scipy(problem: dict):
     def residuals(x):
         return pose_graph_residuals(start.retract(x.reshape(k, 6)), graph).ravel()
 
-    def edge(x_i, x_j, pose_i, pose_j, single):
-        poses = mj.SE3(
-            mj.SO3(jnp.stack([pose_i.rotation.wxyz, pose_j.rotation.wxyz])),
-            jnp.stack([pose_i.translation, pose_j.translation]),
-        )
-        return pose_graph_residuals(poses.retract(jnp.stack([x_i, x_j])), single)[0]
-
-    @jax.jit
-    def blocks(x):
-        x = x.reshape(k, 6)
-        pose = lambda idx: mj.SE3(mj.SO3(start.rotation.wxyz[idx]), start.translation[idx])
-
-        def one(a, b, rotation, translation, information):
-            single = PoseGraph(
-                jnp.zeros(1, jnp.int32),
-                jnp.ones(1, jnp.int32),
-                mj.SE3(mj.SO3(rotation[None]), translation[None]),
-                information[None],
-                num_nodes=2,
-            )
-            return jax.jacfwd(edge, argnums=(0, 1))(x[a], x[b], pose(a), pose(b), single)
-
-        measured = graph.measurements
-        return jax.vmap(one)(graph.i, graph.j, measured.rotation.wxyz, measured.translation, graph.information)
-
-    rows = np.repeat(np.arange(6 * m).reshape(m, 6, 1), 12, axis=2)
-    columns = np.concatenate(
-        [np.broadcast_to((6 * i)[:, None, None] + np.arange(6), (m, 6, 6)),
-         np.broadcast_to((6 * j)[:, None, None] + np.arange(6), (m, 6, 6))],
-        axis=2,
-    )  # fmt: skip
+    blocks = _edge_jacobians(start, graph)
+    rows, columns = _block_indices(np.asarray(graph.i), np.asarray(graph.j))
 
     def jacobian(x):
         d_i, d_j = blocks(jnp.asarray(x))
@@ -351,6 +338,60 @@ def _scipy(problem: dict):
         }
 
     return run
+
+
+def _edge_jacobians(start, graph):
+    """A jitted x ↦ (∂r/∂x_i, ∂r/∂x_j), the (m, 6, 6) blocks of each edge's residuals in
+    the chart at `start`, each edge a one-edge PoseGraph (jax.jacfwd, vmapped)."""
+    import jax
+    import jax.numpy as jnp
+
+    import manifold_jax as mj
+    from manifold_jax.objectives import PoseGraph, pose_graph_residuals
+
+    k = graph.num_nodes
+
+    def edge(x_i, x_j, pose_i, pose_j, single):
+        poses = mj.SE3(
+            mj.SO3(jnp.stack([pose_i.rotation.wxyz, pose_j.rotation.wxyz])),
+            jnp.stack([pose_i.translation, pose_j.translation]),
+        )
+        return pose_graph_residuals(poses.retract(jnp.stack([x_i, x_j])), single)[0]
+
+    @jax.jit
+    def blocks(x):
+        x = x.reshape(k, 6)
+        pose = lambda idx: mj.SE3(mj.SO3(start.rotation.wxyz[idx]), start.translation[idx])
+
+        def one(a, b, rotation, translation, information):
+            single = PoseGraph(
+                jnp.zeros(1, jnp.int32),
+                jnp.ones(1, jnp.int32),
+                mj.SE3(mj.SO3(rotation[None]), translation[None]),
+                information[None],
+                num_nodes=2,
+            )
+            return jax.jacfwd(edge, argnums=(0, 1))(x[a], x[b], pose(a), pose(b), single)
+
+        measured = graph.measurements
+        return jax.vmap(one)(graph.i, graph.j, measured.rotation.wxyz, measured.translation, graph.information)
+
+    return blocks
+
+
+def _block_indices(i, j):
+    """The sparse Jacobian's (row, column) per entry of the (m, 6, 12) edge blocks: edge
+    e's 6 residual rows against the 6 variables of pose i[e], then of pose j[e]."""
+    import numpy as np
+
+    m = len(i)
+    rows = np.repeat(np.arange(6 * m).reshape(m, 6, 1), 12, axis=2)
+    columns = np.concatenate(
+        [np.broadcast_to((6 * i)[:, None, None] + np.arange(6), (m, 6, 6)),
+         np.broadcast_to((6 * j)[:, None, None] + np.arange(6), (m, 6, 6))],
+        axis=2,
+    )  # fmt: skip
+    return rows, columns
 
 
 # ------------------------------------------------------------------------------------------
