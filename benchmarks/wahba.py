@@ -218,13 +218,11 @@ def method_rows(results: dict, times: dict, oracle: np.ndarray, n: int, dtype) -
 def loop_rows(problems: dict, oracle: np.ndarray, n: int, svd_time: float, quick: bool) -> list[dict]:
     """The Python-loop baselines (scipy, pymanopt) on a subset, in float64 (their own
     precision), their time per fit scaled to N against the vmapped SVD's."""
-    rows = []
-    count = min(n, 200 if quick else 1000)
-    per_fit, rotations = scipy_loop(problems, count)
-    angle = rotation_angle(rotations, oracle[:count])
-    rows.append(
-        {
-            "method": f"scipy align_vectors loop ({count})",
+
+    def row(method: str, count: int, per_fit: float, rotations: np.ndarray) -> dict:
+        angle = rotation_angle(rotations, oracle[:count])
+        return {
+            "method": f"{method} loop ({count})",
             "dtype": "float64",
             "N": n,
             "us_per_fit": per_fit * 1e6,
@@ -232,28 +230,17 @@ def loop_rows(problems: dict, oracle: np.ndarray, n: int, svd_time: float, quick
             "global_min_pct": 100 * float(np.mean(angle < 1e-6)),
             "max_angle": float(np.max(angle)),
         }
-    )
+
+    count = min(n, 200 if quick else 1000)
+    rows = [row("scipy align_vectors", count, *scipy_loop(problems, count))]
     count = min(n, 10 if quick else 50)
     manopt = pymanopt_loop(problems, count)
     if isinstance(manopt, str):
         print(manopt)
         return rows
     per_fit, rotations, iterations = manopt
-    angle = rotation_angle(rotations, oracle[:count])
-    rows.append(
-        {
-            "method": f"pymanopt TrustRegions loop ({count})",
-            "dtype": "float64",
-            "N": n,
-            "us_per_fit": per_fit * 1e6,
-            "x_svd": per_fit * n / svd_time,
-            "global_min_pct": 100 * float(np.mean(angle < 1e-6)),
-            "max_angle": float(np.max(angle)),
-            "steps_mean": float(np.mean(iterations)),
-            "steps_max": int(np.max(iterations)),
-        }
-    )
-    return rows
+    steps = {"steps_mean": float(np.mean(iterations)), "steps_max": int(np.max(iterations))}
+    return [*rows, {**row("pymanopt TrustRegions", count, per_fit, rotations), **steps}]
 
 
 def size_rows(table: dict, n: int, dtype, options) -> list[dict]:
