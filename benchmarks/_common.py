@@ -33,6 +33,11 @@ import optimistix as optx  # noqa: E402
 
 import manifold_jax as mj  # noqa: E402
 
+# The closed forms the tests check against (tests/wahba.py), imported as tests.wahba:
+# `wahba` alone is benchmarks/wahba.py, which a script's own directory puts first.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.wahba import angle_between  # noqa: E402
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -257,11 +262,9 @@ def umeyama(p, q, *, scale: bool = False, closed_form: Callable = closed_form_nu
 
 
 def rotation_angle(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
-    """The angle of R1ᵀR2, in float64, accurate near 0: |R1 − R2|_F = 2√2 sin(θ/2)."""
-    R1 = np.asarray(R1, np.float64)
-    R2 = np.asarray(R2, np.float64)
-    chord = np.linalg.norm(R1 - R2, axis=(-1, -2)) / (2 * math.sqrt(2))
-    return 2 * np.arcsin(np.clip(chord, 0, 1))
+    """The angle of R1ᵀR2, in float64, accurate near 0 and π, NaN for a NaN fit: the
+    tests' `angle_between` (tests/wahba.py), the one copy of the formula."""
+    return angle_between(R1, R2)
 
 
 def angle_tolerance(dtype) -> float:

@@ -24,7 +24,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 from scipy.spatial.transform import Rotation
-from wahba import wahba_closed_form
+from wahba import angle_between, wahba_closed_form
 
 import manifold_jax as mj
 from manifold_jax.objectives import wahba_cost, wahba_data
@@ -45,10 +45,6 @@ def _problems(batch, seed=0, points=5):
 
 def _svd_solution(u, v):
     return wahba_closed_form(u, v, np.ones(u.shape[:-1]))
-
-
-def _angle(a, b):
-    return 2 * np.arcsin(np.minimum(1, np.linalg.norm(a - b, axis=(-1, -2)) / (2 * np.sqrt(2))))
 
 
 def _data(u, v):
@@ -96,7 +92,7 @@ def test_equals_vmap_of_minimise_and_the_closed_form(reference):
     np.testing.assert_array_equal(sol.stats["num_steps"], vmapped.stats["num_steps"])
     assert sol.stats["value"].shape == sol.stats["num_steps"].shape == sol.result._value.shape == (BATCH,)
     assert bool(jnp.all(sol.result == optx.RESULTS.successful))
-    assert np.all(_angle(np.asarray(sol.value.as_matrix()), _svd_solution(u, v)) < 1e-9)
+    assert np.all(angle_between(np.asarray(sol.value.as_matrix()), _svd_solution(u, v)) < 1e-9)
 
 
 def test_a_nan_problem_changes_nothing_else(reference):
@@ -159,7 +155,7 @@ def test_product_manifold_static_args_and_gradients():
     # Oracle: Kabsch on the centred points.
     centred = lambda x: x - x.mean(1, keepdims=True)
     rotation = _svd_solution(centred(u), centred(v))
-    assert np.all(_angle(np.asarray(sol.value[0].as_matrix()), rotation) < 1e-9)
+    assert np.all(angle_between(np.asarray(sol.value[0].as_matrix()), rotation) < 1e-9)
     t = u.mean(1) - np.einsum("nij,nj->ni", rotation, v.mean(1))
     np.testing.assert_allclose(sol.value[1], t, atol=1e-9)
 

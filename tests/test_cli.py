@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from wahba import cross_covariance, signed_singular_values, wahba_closed_form
+from wahba import angle_between, cross_covariance, signed_singular_values, wahba_closed_form
 
 import manifold_jax as mj
 import manifold_jax.__main__ as cli
@@ -76,7 +76,7 @@ def _scipy(u, v, weights):
 
 
 def _angle(out, i, rotation):
-    return (rotation.inv() * Rotation.from_quat(out["wxyz"][i], scalar_first=True)).magnitude()
+    return angle_between(rotation.as_matrix(), Rotation.from_quat(out["wxyz"][i], scalar_first=True).as_matrix())
 
 
 _hessian = jax.jit(lambda wxyz, data: mj.value_grad_hessian(wahba_cost, mj.SO3(wxyz), data))

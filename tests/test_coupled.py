@@ -14,6 +14,7 @@ import pytest
 import scipy.linalg
 from hypothesis import given, settings
 from scipy.spatial.transform import Rotation
+from wahba import angle_between
 
 import manifold_jax as mj
 from manifold_jax import losses
@@ -405,7 +406,7 @@ def test_pose_graph_initialisation_is_close_with_noise():
     start = pose_graph_initialisation(graph)
     aligned = np.linalg.inv(truth[0]) @ truth
     got = matrices_of(start)
-    angle = Rotation.from_matrix(np.swapaxes(got[:, :3, :3], -1, -2) @ aligned[:, :3, :3]).magnitude()
+    angle = angle_between(got[:, :3, :3], aligned[:, :3, :3])
     assert angle.max() < 5 * sigma
     # Translations of size ~2 over paths of a few edges, each with noise σ.
     assert np.abs(got[:, :3, 3] - aligned[:, :3, 3]).max() < 20 * sigma

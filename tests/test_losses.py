@@ -15,6 +15,7 @@ import pytest
 import scipy.optimize
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
+from wahba import angle_between
 
 import manifold_jax as mj
 from manifold_jax._chart import residual_jacobian_aux
@@ -177,10 +178,6 @@ def _residual(r, data):
     return u - r.apply(v)
 
 
-def _angle(a, b):
-    return Rotation.from_matrix(np.swapaxes(np.asarray(a), -1, -2) @ np.asarray(b)).magnitude()
-
-
 @pytest.mark.parametrize(
     ("kind", "solver"), [("huber", None), ("cauchy", mj.Newton())], ids=["LM-huber", "Newton-cauchy"]
 )
@@ -208,7 +205,7 @@ def test_matches_scipy_robust_least_squares(kind, solver):
         ftol=1e-15,
         gtol=1e-15,
     )
-    assert _angle(sol.value.as_matrix(), Rotation.from_rotvec(reference.x).as_matrix()) < 1e-7
+    assert angle_between(sol.value.as_matrix(), Rotation.from_rotvec(reference.x).as_matrix()) < 1e-7
     np.testing.assert_allclose(sol.stats["value"], reference.cost, rtol=1e-9)
 
 
@@ -227,7 +224,7 @@ def test_graduated_recovers_the_truth_under_vmap_and_jit():
             jax.vmap(lambda d: mj.least_squares(_residual, identity, d, loss=loss, graduated=True, throw=False))
         )
         sol = solve(data)
-        within = _angle(sol.value.as_matrix(), truth) < ONE_DEGREE
+        within = angle_between(sol.value.as_matrix(), truth) < ONE_DEGREE
         rates[type(loss).__name__] = (within[:100].mean(), within[100:].mean())
         assert np.all(np.asarray(sol.result._value) == optx.RESULTS.successful._value)
         assert np.all(np.asarray(sol.stats["gnc_stages"]) >= 1)
@@ -249,7 +246,7 @@ def test_derivative_through_a_robust_solve():
         lambda u: mj.least_squares(_residual, start, (u, v), loss=loss, graduated=graduated).value.as_matrix()
     )
     fitted = lambda u: jnp.sum(probe * solve(u))  # noqa: E731
-    assert _angle(solve(u), truth[0]) < 0.05
+    assert angle_between(solve(u), truth[0]) < 0.05
     grad = jax.grad(fitted)(u)
     direction = jnp.asarray(np.random.default_rng(10).normal(size=u.shape))
     h = 1e-5

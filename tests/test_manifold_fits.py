@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from scipy.spatial.transform import Rotation
+from wahba import angle_between
 
 import manifold_jax as mj
 
@@ -39,10 +40,6 @@ def _kabsch(p: np.ndarray, q: np.ndarray, scale: bool = False):
     s = np.sum(d * signs, axis=-1) / np.sum(p_centred**2, axis=(-1, -2)) if scale else np.ones(d.shape[:-1])
     translation = q_mean[..., 0, :] - s[..., None] * np.einsum("...ij,...j->...i", rotation, p_mean[..., 0, :])
     return rotation, s, translation
-
-
-def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return Rotation.from_matrix(np.swapaxes(a, -1, -2) @ b).magnitude()
 
 
 # -- S²: the Rayleigh quotient --------------------------------------------------------
@@ -121,7 +118,7 @@ def test_registration_is_kabsch():
     sol = _solve_all(lambda p, q: mj.minimise(cost, mj.SE3.identity(), (p, q), throw=False), source, target)
     rotation, _, translation = _kabsch(source, target)
     tolerance = _solver_tolerance(sol.value.translation)
-    assert np.all(_angle_between(np.asarray(sol.value.rotation.as_matrix()), rotation) <= tolerance)
+    assert np.all(angle_between(np.asarray(sol.value.rotation.as_matrix()), rotation) <= tolerance)
     assert np.all(np.abs(np.asarray(sol.value.translation) - translation).max(axis=-1) <= tolerance)
     assert np.all(np.asarray(sol.stats["min_eigenvalue"]) > 0)  # a minimum, not a saddle
 
@@ -155,7 +152,7 @@ def test_camera_pose_from_exact_projections():
 
     sol = _solve_all(solve, start_rotation, start_translation, world, images)
     tolerance = _solver_tolerance(sol.value.translation)
-    assert np.all(_angle_between(np.asarray(sol.value.rotation.as_matrix()), truth) <= tolerance)
+    assert np.all(angle_between(np.asarray(sol.value.rotation.as_matrix()), truth) <= tolerance)
     assert np.all(np.abs(np.asarray(sol.value.translation) - truth_translation).max(axis=-1) <= tolerance)
 
 
@@ -185,6 +182,6 @@ def test_similarity_fit_over_product_is_umeyama():
     rotation, s, translation = _kabsch(source, target, scale=True)
     fitted_rotation, fitted_log_scale, fitted_translation = sol.value
     tolerance = _solver_tolerance(fitted_log_scale[:, None], fitted_translation)
-    assert np.all(_angle_between(np.asarray(fitted_rotation.as_matrix()), rotation) <= tolerance)
+    assert np.all(angle_between(np.asarray(fitted_rotation.as_matrix()), rotation) <= tolerance)
     assert np.all(np.abs(np.asarray(fitted_log_scale) - np.log(s)) <= tolerance)
     assert np.all(np.abs(np.asarray(fitted_translation) - translation).max(axis=-1) <= tolerance)

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 from test_manifold_fits import _kabsch
+from wahba import angle_between
 
 import manifold_jax as mj
 
@@ -53,7 +54,7 @@ def test_adam_fits_a_rigid_motion_like_kabsch(kind):
     expected_rotation, _, expected_translation = _kabsch(p, q)
     # Adam with the decaying rate reaches the optimum to rounding here (~1e-13); the
     # bound leaves room for other platforms' arithmetic, far below the noise (0.05).
-    angle = Rotation.from_matrix(np.asarray(rotation.as_matrix()).T @ expected_rotation).magnitude()
+    angle = angle_between(np.asarray(rotation.as_matrix()), expected_rotation)
     assert angle < 1e-10
     assert np.abs(np.asarray(translation) - expected_translation).max() < 1e-10
 

@@ -12,6 +12,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 from scipy.spatial.transform import Rotation
+from wahba import angle_between
 
 import manifold_jax as mj
 from manifold_jax._newton import OPERATOR_THRESHOLD
@@ -172,7 +173,7 @@ def _up_to_gauge(a, b):
     """The largest angle between the rotations a_k and G b_k, G the best global rotation."""
     columns = lambda m: np.swapaxes(m, -1, -2).reshape(-1, 3)
     g = Rotation.align_vectors(columns(a), columns(b))[0]  # a_k ≈ G b_k, every column
-    return np.max(Rotation.from_matrix(np.swapaxes(a, -1, -2) @ (g.as_matrix() @ b)).magnitude())
+    return np.max(angle_between(a, g.as_matrix() @ b))
 
 
 @jax.jit

@@ -93,10 +93,15 @@ def wahba_cost(rotation, data):
 
 
 def angle_between(a: npt.ArrayLike, b: npt.ArrayLike) -> np.ndarray:
-    """The angle of the rotation aᵀb, for stacks of rotation matrices."""
-    return Rotation.from_matrix(
-        np.swapaxes(np.asarray(a, dtype=np.float64), -1, -2) @ np.asarray(b, dtype=np.float64)
-    ).magnitude()
+    """The angle θ ∈ [0, π] of the rotation C = aᵀb, for stacks of rotation matrices, in
+    float64: θ = atan2(|C − Cᵀ|_F / √2, tr C − 1), as C − Cᵀ = 2 sin θ [n]× (|[n]×|_F = √2)
+    and tr C = 1 + 2 cos θ. Accurate to rounding at 0 and at π alike (arccos of the trace
+    loses half the digits near 0, the chord 2 arcsin(|a − b|_F / 2√2) near π), and NaN
+    for a NaN input, where scipy's `Rotation.from_matrix` raises: a benchmark's failed
+    fits are NaN. The one angle of the tests and the benchmarks."""
+    c = np.swapaxes(np.asarray(a, dtype=np.float64), -1, -2) @ np.asarray(b, dtype=np.float64)
+    sine = np.linalg.norm(c - np.swapaxes(c, -1, -2), axis=(-1, -2)) / np.sqrt(2)
+    return np.arctan2(sine, np.trace(c, axis1=-2, axis2=-1) - 1)
 
 
 def wahba_high_precision(u, v, w, digits: int = 40) -> np.ndarray:
