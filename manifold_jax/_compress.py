@@ -223,6 +223,21 @@ def _apply_linear(eqn, invals, positions, m: int, counter: _Counter) -> list:
     return [_Poly(out, var.aval.shape, var.aval.dtype) for out, var in zip(outs, eqn.outvars)]
 
 
+def _product_terms(a: _Poly, b: _Poly, pair: Callable) -> dict:
+    """The terms of a product of two polynomials: `pair(k, ta, tb)`, the coefficients of
+    degree k = ka + kb from the terms ta of a and tb of b, summed over the pairs of each
+    degree. A degree above `_MAX_DEGREE` raises `NotPolynomial`."""
+    terms: dict = {}
+    for ka, ta in a.terms.items():
+        for kb, tb in b.terms.items():
+            k = ka + kb
+            if k > _MAX_DEGREE:
+                raise NotPolynomial(f"degree {k} > {_MAX_DEGREE}")
+            product = pair(k, ta, tb)
+            terms[k] = terms[k] + product if k in terms else product
+    return terms
+
+
 def _apply_bilinear(eqn, a, b, m: int, counter: _Counter) -> _Poly:
     out_aval = eqn.outvars[0].aval
     if not isinstance(a, _Poly) or not isinstance(b, _Poly):
@@ -232,20 +247,17 @@ def _apply_bilinear(eqn, a, b, m: int, counter: _Counter) -> _Poly:
     if eqn.primitive.name == "dot_general":
         (contracting, _), _ = eqn.params["dimension_numbers"]
         contracted = math.prod(a.shape[i] for i in contracting)
-    terms: dict = {}
-    for ka, ta in a.terms.items():
-        for kb, tb in b.terms.items():
-            k = ka + kb
-            if k > _MAX_DEGREE:
-                raise NotPolynomial(f"degree {k} > {_MAX_DEGREE}")
-            # The coefficient of δ^⊗ka ⊗ δ^⊗kb is the primitive applied to every pair of
-            # coefficients: an outer product in the two coefficient axes.
-            inner = jax.vmap(lambda x, y: _bind(eqn, x, y), in_axes=(None, 0), out_axes=0)
-            outer = jax.vmap(inner, in_axes=(0, None), out_axes=0)(ta, tb)
-            product = outer.reshape(m**k, *out_aval.shape)
-            terms[k] = terms[k] + product if k in terms else product
-            counter.poly += 2 * product.size * contracted
-    return _Poly(terms, out_aval.shape, out_aval.dtype)
+
+    def pair(k: int, ta, tb):
+        # The coefficient of δ^⊗ka ⊗ δ^⊗kb is the primitive applied to every pair of
+        # coefficients: an outer product in the two coefficient axes.
+        inner = jax.vmap(lambda x, y: _bind(eqn, x, y), in_axes=(None, 0), out_axes=0)
+        outer = jax.vmap(inner, in_axes=(0, None), out_axes=0)(ta, tb)
+        product = outer.reshape(m**k, *out_aval.shape)
+        counter.poly += 2 * product.size * contracted
+        return product
+
+    return _Poly(_product_terms(a, b, pair), out_aval.shape, out_aval.dtype)
 
 
 def _power(eqn, a: _Poly, exponent: int, m: int, counter: _Counter):
@@ -263,19 +275,16 @@ def _power(eqn, a: _Poly, exponent: int, m: int, counter: _Counter):
 
 def _multiply(a: _Poly, b: _Poly, aval, m: int, counter: _Counter) -> _Poly:
     """Elementwise a·b of two polynomials of the same shape."""
-    terms: dict = {}
-    for ka, ta in a.terms.items():
-        for kb, tb in b.terms.items():
-            k = ka + kb
-            if k > _MAX_DEGREE:
-                raise NotPolynomial(f"degree {k} > {_MAX_DEGREE}")
-            ndim = len(aval.shape)
-            left = ta.reshape(ta.shape[0], 1, *(1,) * (ndim - ta.ndim + 1), *ta.shape[1:])
-            right = tb.reshape(1, tb.shape[0], *(1,) * (ndim - tb.ndim + 1), *tb.shape[1:])
-            product = (left * right).reshape(m**k, *aval.shape)
-            terms[k] = terms[k] + product if k in terms else product
-            counter.poly += product.size
-    return _Poly(terms, aval.shape, aval.dtype)
+    ndim = len(aval.shape)
+
+    def pair(k: int, ta, tb):
+        left = ta.reshape(ta.shape[0], 1, *(1,) * (ndim - ta.ndim + 1), *ta.shape[1:])
+        right = tb.reshape(1, tb.shape[0], *(1,) * (ndim - tb.ndim + 1), *tb.shape[1:])
+        product = (left * right).reshape(m**k, *aval.shape)
+        counter.poly += product.size
+        return product
+
+    return _Poly(_product_terms(a, b, pair), aval.shape, aval.dtype)
 
 
 def _expand(value, m: int, counter: _Counter):

@@ -67,6 +67,28 @@ def _edge_indices(name: str, i, j, m_expected: int | None, num_nodes: int | None
     return i, j, int(num_nodes)
 
 
+def _edges(name: str, label: str, measured, kind: type, i, j, num_nodes: int | None) -> tuple:
+    """(m, i, j, num_nodes) of a graph whose edges measure `measured`, a `kind` (SO3 or
+    SE3) of batch shape (m,): its type and batch shape checked, then the indices."""
+    if not isinstance(measured, kind):
+        raise TypeError(f"{name}: `{label}` must be an mj.{kind.__name__}; got {type(measured).__name__}.")
+    if len(measured.batch_shape) != 1:
+        raise ValueError(f"{name}: `{label}` must have batch shape (m,); got {measured.batch_shape}.")
+    m = measured.batch_shape[0]
+    return (m, *_edge_indices(name, i, j, m, num_nodes))
+
+
+def _per_edge(name: str, label: str, value, default: Array) -> Array:
+    """`value` (per-edge weights or information matrices) in the shape and dtype of
+    `default`, which `None` stands for."""
+    if value is None:
+        return default
+    x = jnp.asarray(value).astype(default.dtype)
+    if x.shape != default.shape:
+        raise ValueError(f"{name}: `{label}` must have shape {default.shape}; got {x.shape}.")
+    return x
+
+
 class RotationGraph(eqx.Module):
     """Relative rotation measurements: edge e joins vertices `i[e]` → `j[e]` and measures
     `rotations[e]` ≈ R_i⁻¹ R_j (GTSAM's `BetweenFactor<Rot3>(i, j, R_ij)`), with weight
@@ -91,17 +113,9 @@ class RotationGraph(eqx.Module):
     num_nodes: int = eqx.field(static=True)
 
     def __init__(self, i, j, rotations: SO3, weights: ArrayLike | None = None, num_nodes: int | None = None):
-        if not isinstance(rotations, SO3):
-            raise TypeError(f"RotationGraph: `rotations` must be an mj.SO3; got {type(rotations).__name__}.")
-        if len(rotations.batch_shape) != 1:
-            raise ValueError(f"RotationGraph: `rotations` must have batch shape (m,); got {rotations.batch_shape}.")
-        m = rotations.batch_shape[0]
-        self.i, self.j, self.num_nodes = _edge_indices("RotationGraph", i, j, m, num_nodes)
+        m, self.i, self.j, self.num_nodes = _edges("RotationGraph", "rotations", rotations, SO3, i, j, num_nodes)
         self.rotations = rotations
-        dtype = rotations.wxyz.dtype
-        w = jnp.ones((m,), dtype) if weights is None else jnp.asarray(weights, dtype)
-        if w.shape != (m,):
-            raise ValueError(f"RotationGraph: `weights` must have shape ({m},); got {w.shape}.")
+        w = _per_edge("RotationGraph", "weights", weights, jnp.ones((m,), rotations.wxyz.dtype))
         if _concrete(w) and not bool(jnp.all(w >= 0) & jnp.all(jnp.isfinite(w))):
             raise ValueError("RotationGraph: `weights` must be finite and non-negative.")
         self.weights = w
@@ -133,18 +147,11 @@ class PoseGraph(eqx.Module):
     num_nodes: int = eqx.field(static=True)
 
     def __init__(self, i, j, measurements: SE3, information: ArrayLike | None = None, num_nodes: int | None = None):
-        if not isinstance(measurements, SE3):
-            raise TypeError(f"PoseGraph: `measurements` must be an mj.SE3; got {type(measurements).__name__}.")
-        if len(measurements.batch_shape) != 1:
-            raise ValueError(f"PoseGraph: `measurements` must have batch shape (m,); got {measurements.batch_shape}.")
-        m = measurements.batch_shape[0]
-        self.i, self.j, self.num_nodes = _edge_indices("PoseGraph", i, j, m, num_nodes)
+        m, self.i, self.j, self.num_nodes = _edges("PoseGraph", "measurements", measurements, SE3, i, j, num_nodes)
         self.measurements = measurements
         dtype = measurements.translation.dtype
-        info = jnp.broadcast_to(jnp.eye(6, dtype=dtype), (m, 6, 6)) if information is None else jnp.asarray(information)
-        info = info.astype(dtype)
-        if info.shape != (m, 6, 6):
-            raise ValueError(f"PoseGraph: `information` must have shape ({m}, 6, 6); got {info.shape}.")
+        identities = jnp.broadcast_to(jnp.eye(6, dtype=dtype), (m, 6, 6))
+        info = _per_edge("PoseGraph", "information", information, identities)
         if _concrete(info):
             x = np.asarray(info)
             if not np.all(np.isfinite(x)):
@@ -402,9 +409,18 @@ def _degree(graph_i, graph_j, weights, num_nodes):
     return jax.ops.segment_sum(weights, graph_i, num_nodes) + jax.ops.segment_sum(weights, graph_j, num_nodes)
 
 
-def _check_anchor(anchor: int, num_nodes: int, name: str) -> None:
+def _initialisation_options(name: str, graph, kind: type, anchor: int, rtol, max_steps) -> tuple:
+    """(rtol, max_steps), their defaults filled in, for the initialisation `name`, once
+    `graph` is checked to be a `kind` and `anchor` one of its vertices."""
+    if not isinstance(graph, kind):
+        raise TypeError(f"{name} needs a {kind.__name__}; got {type(graph).__name__}.")
+    num_nodes = graph.num_nodes
     if isinstance(anchor, bool) or not isinstance(anchor, (int, np.integer)) or not 0 <= anchor < num_nodes:
         raise ValueError(f"{name}: `anchor` must be a vertex index in 0..{num_nodes - 1}; got {anchor!r}.")
+    dtype = graph.rotations.wxyz.dtype if isinstance(graph, RotationGraph) else graph.measurements.translation.dtype
+    rtol = _default_rtol(dtype) if rtol is None else rtol
+    max_steps = 2 * num_nodes + 100 if max_steps is None else max_steps
+    return rtol, max_steps
 
 
 def _refuse_unreachable(name: str, value, unreachable: Array):
@@ -478,6 +494,22 @@ def _project(matrices: Array) -> SO3:
     return SO3(quaternion.from_matrix(u @ vt))
 
 
+def _chordal_rotations(name: str, graph, measured: SO3, weights: Array, anchor: int, rtol, max_steps) -> SO3:
+    """The chordal relaxation's rotations (`chordal_initialisation`) of `graph`'s edges
+    measuring `measured` with `weights`, refused where the anchor does not reach."""
+    x, unreachable = _chordal_matrices(
+        graph.i,
+        graph.j,
+        measured.as_matrix(),
+        weights,
+        graph.num_nodes,
+        jnp.asarray(anchor),  # traced: one compilation for every anchor
+        rtol,
+        max_steps,
+    )
+    return _project(_refuse_unreachable(name, x, unreachable))
+
+
 def chordal_initialisation(
     graph: RotationGraph, *, anchor: int = 0, rtol: float | None = None, max_steps: int | None = None
 ) -> SO3:
@@ -513,24 +545,9 @@ def chordal_initialisation(
     >>> sol = mj.minimise(mj.objectives.rotation_averaging_cost, start, graph)
     ```
     """
-    if not isinstance(graph, RotationGraph):
-        raise TypeError(f"chordal_initialisation needs a RotationGraph; got {type(graph).__name__}.")
-    _check_anchor(anchor, graph.num_nodes, "chordal_initialisation")
-    dtype = graph.rotations.wxyz.dtype
-    rtol = _default_rtol(dtype) if rtol is None else rtol
-    max_steps = 2 * graph.num_nodes + 100 if max_steps is None else max_steps
-    x, unreachable = _chordal_matrices(
-        graph.i,
-        graph.j,
-        graph.rotations.as_matrix(),
-        graph.weights,
-        graph.num_nodes,
-        jnp.asarray(anchor),  # traced: one compilation for every anchor
-        rtol,
-        max_steps,
-    )
-    x = _refuse_unreachable("chordal_initialisation", x, unreachable)
-    return _project(x)
+    name = "chordal_initialisation"
+    rtol, max_steps = _initialisation_options(name, graph, RotationGraph, anchor, rtol, max_steps)
+    return _chordal_rotations(name, graph, graph.rotations, graph.weights, anchor, rtol, max_steps)
 
 
 @eqx.filter_jit
@@ -586,28 +603,13 @@ def pose_graph_initialisation(
     >>> sol = mj.minimise(mj.objectives.pose_graph_cost, start, graph)
     ```
     """
-    if not isinstance(graph, PoseGraph):
-        raise TypeError(f"pose_graph_initialisation needs a PoseGraph; got {type(graph).__name__}.")
-    _check_anchor(anchor, graph.num_nodes, "pose_graph_initialisation")
-    dtype = graph.measurements.translation.dtype
-    rtol = _default_rtol(dtype) if rtol is None else rtol
-    max_steps = 2 * graph.num_nodes + 100 if max_steps is None else max_steps
+    name = "pose_graph_initialisation"
+    rtol, max_steps = _initialisation_options(name, graph, PoseGraph, anchor, rtol, max_steps)
     diagonal = jnp.diagonal(graph.information, axis1=-2, axis2=-1)
     rotation_weights = jnp.mean(diagonal[:, :3], axis=-1)
     translation_weights = jnp.mean(diagonal[:, 3:], axis=-1)
-    x, unreachable = _chordal_matrices(
-        graph.i,
-        graph.j,
-        graph.measurements.rotation.as_matrix(),
-        rotation_weights,
-        graph.num_nodes,
-        jnp.asarray(anchor),
-        rtol,
-        max_steps,
-    )
-    x = _refuse_unreachable("pose_graph_initialisation", x, unreachable)
-    rotations = _project(x)
+    rotations = _chordal_rotations(name, graph, graph.measurements.rotation, rotation_weights, anchor, rtol, max_steps)
     translations = _translations(graph, rotations, translation_weights, jnp.asarray(anchor), rtol, max_steps)
     unreachable = _unreachable(graph.i, graph.j, translation_weights, graph.num_nodes, jnp.asarray(anchor))
-    translations = _refuse_unreachable("pose_graph_initialisation (translations)", translations, unreachable)
+    translations = _refuse_unreachable(f"{name} (translations)", translations, unreachable)
     return SE3(rotations, translations)
