@@ -49,7 +49,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar, ScalarLike
 
 from ._chart import chart_origin, pullback
-from ._manifold import _leaf_size, _leaves, is_point
+from ._manifold import is_point, tangent_dim
 from ._misc import safe_divide, safe_norm, usable_scale
 from ._trust_region import FLAT_CURVATURE, FLAT_GRADIENT
 
@@ -87,8 +87,8 @@ def block_index(y: PyTree) -> np.ndarray:
     entry (its coupling to other entries is not assumed to be small). b is the largest
     block size."""
     blocks, start = [], 0
-    for leaf in _leaves(y):
-        size = _leaf_size(leaf)
+    for leaf in jax.tree.leaves(y, is_leaf=is_point):
+        size = tangent_dim(leaf)
         width = leaf.tangent_dim if is_point(leaf) else 1
         for first in range(start, start + size, width):
             blocks.append(list(range(first, first + width)))
