@@ -7,8 +7,8 @@ solution moves as retract(y*, δω).
 
 optimistix's own `ImplicitAdjoint` uses the *ambient* condition ∇_q f(q*) = 0, which
 does not hold at a constrained optimum (∇_q f is normal to the manifold there, not
-zero): measured 0.1–15 % relative error in d(solution)/d(data), or a singular solve
-(`docs/design.md`, fact 2).
+zero): its derivatives of the solution are wrong far beyond rounding, or its solve is
+singular (`docs/design.md`, fact 2; `pytest tests/test_adjoint.py -k ambient`).
 
 **The linear solve.** For small tangent spaces H is formed (n forward-over-reverse
 passes) and solved by an SVD, which gives the minimum-norm answer when H is singular.

@@ -35,9 +35,9 @@ tensors, gives the exact derivatives of the solution with respect to the data.
 
 **Why the expansion is at x₀ = y0.** The coefficients of a polynomial expanded far
 from the solution are large, and its value near the solution is a small difference
-of them (the rounding problem that `objectives.py` measures for the expanded Wahba
-cost). Expanding at the start point makes T₀ = f(y0) exact and keeps the cancellation
-to the size of the change of f over the solve.
+of them (the rounding problem of the expanded Wahba cost, see `objectives.py`).
+Expanding at the start point makes T₀ = f(y0) exact and keeps the cancellation to
+the size of the change of f over the solve.
 
 **When it is used.** Only where it is cheaper (`_worth_it`): the cost of computing
 the tensors, counted from the interpreter's operations, must be below an estimate of

@@ -14,7 +14,7 @@ sets here are built in float64 NumPy, at trace time, in two stages:
     unoriented directions q and −q are one point). The spirals alone leave holes for
     small k (two super-Fibonacci quaternions of k = 2 are nearly antipodal, i.e.
     nearly the same rotation); repulsion closes them, e.g. k = 4 and k = 12 come
-    within 1 % of the covering radii of the half-turn and the tetrahedral groups.
+    close to the covering radii of the half-turn and the tetrahedral groups.
     Repulsion costs O(k²) per step, so it is applied only up to `_REFINE_UP_TO`
     points; larger sets are the spirals as they are.
 
@@ -47,9 +47,10 @@ def _repel(points: np.ndarray, antipodal: bool) -> np.ndarray:
     d² = 2 − 2c (the sphere) or 1 − c² (antipodal points identified), c = pᵢ·pⱼ.
 
     The exponent (Riesz s = 2) and the step count were chosen by the measured covering
-    radius on SO(3) for k ≤ 64 (s = 2, 4, 8, 16 and 300 or 1000 steps tried; s = 2
-    with 300 steps was best or within 3 % of best). The step moves the point with the
-    largest force by `rate` radians; the rate shrinks with k like the spacing."""
+    radius on SO(3) for k ≤ 64 (s = 2, 4, 8, 16 and 300 or 1000 steps tried; no other
+    choice was clearly better: benchmarks/NOTES.md, "Covering radii"). The step moves
+    the point with the largest force by `rate` radians; the rate shrinks with k like
+    the spacing."""
     k, dim = points.shape
     if k < 2 or k > _REFINE_UP_TO:
         return points

@@ -4,8 +4,9 @@ For a rotation the chart Hessian is 3×3, and under `vmap` LAPACK's `syevd` is c
 once per problem; this closed form was several times faster, and as accurate on a set
 of hard matrices (repeated, triple, zero, near-multiples of I, 1e-8-conditioned
 spectra), in float64 and float32 (`python benchmarks/eigh.py`; figures in
-benchmarks/NOTES.md). The solver diagonalises one Hessian per step: with LAPACK that
-was half of a step's cost.
+benchmarks/NOTES.md, "Eigendecomposition"). The solver diagonalises one Hessian per
+step: with LAPACK that was the largest single cost of a step (benchmarks/NOTES.md,
+"Variants", the LAPACK row).
 """
 
 import jax

@@ -95,9 +95,10 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
     pure: bool = False
     hessian: str = "auto"
     cg_max_steps: int | None = None
-    # 1 rad. On 10⁴ Wahba fits from the identity 1.5 saved 0.2 steps on average and
-    # one at most, but on the paper's example (starts 0.6 rad out) its long first
-    # Newton step overshot and cost four more steps.
+    # 1 rad. A larger first radius (π/2) saved a fraction of a step on Wahba fits from
+    # the identity, but on the paper's example (starts 0.6 rad out) its long first
+    # Newton step overshot and cost more steps (benchmarks/NOTES.md, "Optimisation
+    # proposals for the core", 6).
     initial_radius: float = 1.0
     max_radius: float = 1e6
     accept_cutoff: float = 1e-4

@@ -56,9 +56,9 @@ from .losses import (
 
 # The factor of μ per stage: 2, where the paper and GTSAM's `GncParams` use 1.4. Under
 # vmap the stages run until the slowest problem's last one, so their number is the cost;
-# on Wahba fits with 20 % and 50 % outliers (GNC-GM and GNC-TLS, a = 0.1) 2 recovered the
-# same fits as 1.4 in half the stages and two thirds to four fifths of the solver steps
-# (benchmarks/NOTES.md, "GNC schedule").
+# on Wahba fits with outliers (GNC-GM and GNC-TLS) 2 recovered the same fits as 1.4 in
+# half the stages (log 2 / log 1.4 ≈ 2) and fewer solver steps (benchmarks/NOTES.md,
+# "GNC schedule").
 MU_FACTOR = 2.0
 # The most stages (the paper's and GTSAM's default).
 MAX_STAGES = 100
@@ -67,10 +67,8 @@ MAX_STAGES = 100
 TLS_MIN_MU = 1e-6
 # The solver's rtol and atol in the stages before the final solve, which only choose
 # the basin that the final solve (at the solver's own tolerance) converges in. Measured
-# with the earlier μ factor 1.4 on 300 Wahba fits (20 pairs, 20 % and 50 % outliers,
-# GemanMcClure(0.1), from the identity): the same fits recovered as with the default
-# tolerance, with 4× fewer
-# solver steps.
+# on Wahba fits with outliers (GemanMcClure, from the identity): the same fits
+# recovered as with the default tolerance, in several times fewer solver steps.
 STAGE_TOLERANCE = 1e-3
 
 

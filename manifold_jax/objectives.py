@@ -18,14 +18,9 @@ Why not the shorter expansion Σ w(|u|² + |v|²) − 2 tr(Rᵀ B), B = Σ w u v
 cheap, but it computes a small cost as the difference of two large numbers, so its
 rounding error is eps · Σ w|u|², not eps · cost. The trust-region test compares
 decreases of f between iterates; below that rounding level it rejects good steps.
-Measured on 2000 random fits (10 points, noise 0.01, from the identity), the largest
-angle to the SVD solution (rad) and the most steps:
-
-| form                   | float64        | float32        |
-|------------------------|----------------|----------------|
-| Σ ‖u − R v‖², n terms | 1.6e-9, 10     | 4.7e-5, 7      |
-| const − 2 tr(Rᵀ B)     | 6.2e-8, 17     | 8.8e-4, 10     |
-| three points (here)    | 1.6e-9, 9      | 6.1e-5, 7      |
+Measured on random fits from the identity, in float64 and float32, the expanded form
+ended farther from the SVD solution and took more steps than the n-term sum, which
+the three-point form matched (benchmarks/NOTES.md, "Wahba: the three-point form").
 """
 
 import equinox as eqx
