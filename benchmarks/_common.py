@@ -36,7 +36,7 @@ import manifold_jax as mj  # noqa: E402
 # The closed forms the tests check against (tests/wahba.py), imported as tests.wahba:
 # `wahba` alone is benchmarks/wahba.py, which a script's own directory puts first.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.wahba import angle_between  # noqa: E402
+from tests.wahba import angle_between, umeyama as _umeyama  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -247,18 +247,12 @@ def closed_form_jax(B: jax.Array) -> jax.Array:
 
 def umeyama(p, q, *, scale: bool = False, closed_form: Callable = closed_form_numpy, xp=np):
     """argmin Σ|q − (s R p + t)|² over rotations R and translations t (and s > 0 with
-    `scale`; else s = 1): Umeyama (1991), the Wahba closed form of the centred
-    cross-covariance B, and s = tr(RᵀB) / Σ|p − p̄|² (the signed singular values' sum).
-    Returns `(R, s, t)`. NumPy float64 by default, the oracle, for stacks (..., n, 3);
-    `closed_form=closed_form_jax, xp=jnp` for one problem in JAX (vmapped by the caller).
+    `scale`; else s = 1): Umeyama (1991), tests/wahba.py's `umeyama` (the one copy) with
+    R = `closed_form`(B) of the centred cross-covariance B. Returns `(R, s, t)`. NumPy
+    float64 by default, the oracle, for stacks (..., n, 3); `closed_form=closed_form_jax,
+    xp=jnp` for one problem in JAX (vmapped by the caller).
     """
-    p_mean, q_mean = p.mean(axis=-2, keepdims=True), q.mean(axis=-2, keepdims=True)
-    p_centred = p - p_mean
-    B = xp.einsum("...ki,...kj->...ij", q - q_mean, p_centred)
-    R = closed_form(B)
-    s = xp.sum(R * B, axis=(-1, -2)) / xp.sum(p_centred**2, axis=(-1, -2)) if scale else xp.ones(B.shape[:-2], B.dtype)
-    t = q_mean[..., 0, :] - s[..., None] * xp.einsum("...ij,...j->...i", R, p_mean[..., 0, :])
-    return R, s, t
+    return _umeyama(xp.asarray(p), xp.asarray(q), scale=scale, closed_form=closed_form)
 
 
 def rotation_angle(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:

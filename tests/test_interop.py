@@ -10,8 +10,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 from scipy.spatial.transform import Rotation
-from test_manifold_fits import _kabsch
-from wahba import angle_between, wahba_closed_form, wahba_problems
+from wahba import angle_between, umeyama, wahba_closed_form, wahba_problems
 
 import manifold_jax as mj
 
@@ -176,7 +175,7 @@ def test_least_squares_over_a_pytree_with_jaxlie_se3():
     y0 = {"pose": jaxlie.SE3.identity(), "log_scale": jnp.zeros(())}
     sol = mj.least_squares(residual, y0, (jnp.asarray(source), jnp.asarray(target)))
     assert type(sol.value["pose"]) is jaxlie.SE3
-    rotation, scale, translation = _kabsch(source, target, scale=True)
+    rotation, scale, translation = umeyama(source, target, scale=True)
     pose = sol.value["pose"]
     fitted_scale = np.exp(np.asarray(sol.value["log_scale"]))
     assert angle_between(np.asarray(pose.rotation().as_matrix()), rotation) < 1e-9

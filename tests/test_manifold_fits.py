@@ -1,12 +1,13 @@
 """The solvers on SE3, S2, Line3 and a product manifold, against closed forms: the top
-eigenvector, PCA, Kabsch/Umeyama (numpy SVD), and a pose known by construction."""
+eigenvector, PCA, Kabsch/Umeyama (tests/wahba.py, NumPy SVD), and a pose known by
+construction."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from scipy.spatial.transform import Rotation
-from wahba import angle_between
+from wahba import angle_between, umeyama
 
 import manifold_jax as mj
 
@@ -26,20 +27,6 @@ def _solve_all(solve, *data):
     sol = jax.jit(jax.vmap(solve))(*[jnp.asarray(x) for x in data])
     assert np.all(np.asarray(sol.result == optx.RESULTS.successful))
     return sol
-
-
-def _kabsch(p: np.ndarray, q: np.ndarray, scale: bool = False):
-    """argmin Σ|q − (s R p + t)|² over rotations R (and s > 0 if `scale`): Umeyama (1991)."""
-    p_mean, q_mean = p.mean(axis=-2, keepdims=True), q.mean(axis=-2, keepdims=True)
-    p_centred, q_centred = p - p_mean, q - q_mean
-    covariance = np.einsum("...ki,...kj->...ij", q_centred, p_centred)
-    u, d, vt = np.linalg.svd(covariance)
-    signs = np.ones(d.shape)
-    signs[..., 2] = np.linalg.det(u @ vt)
-    rotation = u @ (signs[..., :, None] * vt)
-    s = np.sum(d * signs, axis=-1) / np.sum(p_centred**2, axis=(-1, -2)) if scale else np.ones(d.shape[:-1])
-    translation = q_mean[..., 0, :] - s[..., None] * np.einsum("...ij,...j->...i", rotation, p_mean[..., 0, :])
-    return rotation, s, translation
 
 
 # -- S²: the Rayleigh quotient --------------------------------------------------------
@@ -116,7 +103,7 @@ def test_registration_is_kabsch():
         return jnp.sum((pose.apply(p) - q) ** 2)
 
     sol = _solve_all(lambda p, q: mj.minimise(cost, mj.SE3.identity(), (p, q), throw=False), source, target)
-    rotation, _, translation = _kabsch(source, target)
+    rotation, _, translation = umeyama(source, target)
     tolerance = _solver_tolerance(sol.value.translation)
     assert np.all(angle_between(np.asarray(sol.value.rotation.as_matrix()), rotation) <= tolerance)
     assert np.all(np.abs(np.asarray(sol.value.translation) - translation).max(axis=-1) <= tolerance)
@@ -179,7 +166,7 @@ def test_similarity_fit_over_product_is_umeyama():
         return mj.least_squares(residual, start, (p, q), throw=False)
 
     sol = _solve_all(solve, source, target)
-    rotation, s, translation = _kabsch(source, target, scale=True)
+    rotation, s, translation = umeyama(source, target, scale=True)
     fitted_rotation, fitted_log_scale, fitted_translation = sol.value
     tolerance = _solver_tolerance(fitted_log_scale[:, None], fitted_translation)
     assert np.all(angle_between(np.asarray(fitted_rotation.as_matrix()), rotation) <= tolerance)

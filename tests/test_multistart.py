@@ -10,7 +10,7 @@ import optimistix as optx
 import pytest
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
-from wahba import angle_between, wahba_closed_form, wahba_cost, wahba_problems
+from wahba import angle_between, umeyama, wahba_closed_form, wahba_cost, wahba_problems
 
 import manifold_jax as mj
 
@@ -160,15 +160,6 @@ def test_eq5_multistart_reaches_the_brute_force_maximum():
 # -- a similarity with a raw scale against Umeyama ----------------------------------
 
 
-def _umeyama(p, q):
-    """argmin Σ|q − s R p − t|² in closed form: R from the centred Wahba problem."""
-    pc, qc = p - p.mean(1, keepdims=True), q - q.mean(1, keepdims=True)
-    rotation = wahba_closed_form(qc, pc, np.ones(p.shape[:2]))
-    scale = np.einsum("nij,nki,nkj->n", rotation, qc, pc) / np.sum(pc**2, axis=(1, 2))
-    translation = q.mean(1) - scale[:, None] * np.einsum("nij,nj->ni", rotation, p.mean(1))
-    return rotation, scale, translation
-
-
 def similarity_cost(y, data):
     rotation, scale, translation = y
     p, q = data
@@ -189,7 +180,7 @@ def test_similarity_with_a_raw_scale_is_umeyama():
     sol = jax.jit(lambda d: mj.multistart(similarity_cost, starts, d, throw=False, batched=True, chunk_size=64))(
         (jnp.asarray(p), jnp.asarray(q))
     )
-    rotation, scale, translation = _umeyama(p, q)
+    rotation, scale, translation = umeyama(p, q, scale=True)
     fitted_rotation, fitted_scale, fitted_translation = sol.value
     assert np.all(sol.result == optx.RESULTS.successful)
     assert np.all(angle_between(np.asarray(fitted_rotation.as_matrix()), rotation) <= 1e-7)

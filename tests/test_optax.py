@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
-from test_manifold_fits import _kabsch
-from wahba import angle_between
+from wahba import angle_between, umeyama
 
 import manifold_jax as mj
 
@@ -51,7 +50,7 @@ def test_adam_fits_a_rigid_motion_like_kabsch(kind):
     start = (mj.SO3.identity(), jnp.zeros(3)) if kind == "product" else mj.SE3.identity()
     fitted = _train(start, batch)
     rotation, translation = (fitted.rotation, fitted.translation) if kind == "se3" else fitted
-    expected_rotation, _, expected_translation = _kabsch(p, q)
+    expected_rotation, _, expected_translation = umeyama(p, q)
     # Adam with the decaying rate reaches the optimum to rounding here (~1e-13); the
     # bound leaves room for other platforms' arithmetic, far below the noise (0.05).
     angle = angle_between(np.asarray(rotation.as_matrix()), expected_rotation)

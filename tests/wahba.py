@@ -71,18 +71,25 @@ def wahba_closed_form(u, v, w) -> Any:  # NumPy or JAX, as the inputs
     return nearest_rotation(cross_covariance(u, v, w))
 
 
-def umeyama(p, q, scale: bool = False):
+def umeyama(p, q, scale: bool = False, closed_form=nearest_rotation):  # NumPy or JAX, as the inputs
     """argmin Σ|q − (s R p + t)|² over rotations R and translations t (and s > 0 if
-    `scale`, else s = 1): Umeyama (1991); Kabsch without the scale. NumPy, for stacks
-    (..., n, 3). R is the Wahba closed form of the centred points, s = tr(RᵀB) / Σ|p − p̄|²
+    `scale`, else s = 1): Umeyama (1991); Kabsch without the scale. For stacks
+    (..., n, 3), NumPy for NumPy inputs, JAX (under jit/vmap) with a JAX array among
+    them. R is the Wahba closed form of the centred points, s = tr(RᵀB) / Σ|p − p̄|²
     with B their cross-covariance (the signed singular values' sum), t = q̄ − s R p̄.
+    `closed_form` maps B to argmax_R tr(RᵀB): `nearest_rotation`, the tests' oracle;
+    benchmarks/_common.py passes the library's `wahba_svd` of B, the yardstick it times.
     Returns (R, s, t)."""
+    xp = _namespace(p, q)
     p_mean, q_mean = p.mean(axis=-2), q.mean(axis=-2)
     p_centred, q_centred = p - p_mean[..., None, :], q - q_mean[..., None, :]
-    b = cross_covariance(q_centred, p_centred, np.ones(p.shape[:-1]))
-    rotation = nearest_rotation(b)
-    s = np.sum(rotation * b, axis=(-1, -2)) / np.sum(p_centred**2, axis=(-1, -2)) if scale else np.ones(p.shape[:-2])
-    translation = q_mean - s[..., None] * np.einsum("...ij,...j->...i", rotation, p_mean)
+    b = cross_covariance(q_centred, p_centred, xp.ones(p.shape[:-1], p_centred.dtype))
+    rotation = closed_form(b)
+    if scale:
+        s = xp.sum(rotation * b, axis=(-1, -2)) / xp.sum(p_centred**2, axis=(-1, -2))
+    else:
+        s = xp.ones(p.shape[:-2], b.dtype)
+    translation = q_mean - s[..., None] * xp.einsum("...ij,...j->...i", rotation, p_mean)
     return rotation, s, translation
 
 
