@@ -11,6 +11,9 @@ import numpy as np
 
 # A benchmark is an application: it turns on 64-bit mode for its own process.
 jax.config.update("jax_enable_x64", True)
+from _common import random_rotations  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
 import manifold_jax as mj  # noqa: E402
 from manifold_jax.objectives import wahba_cost, wahba_data  # noqa: E402
 
@@ -19,18 +22,14 @@ rng = np.random.default_rng(0)
 
 
 def rotations(n, max_angle=None):
-    q, r = np.linalg.qr(rng.standard_normal((n, 3, 3)))
-    q = q * np.sign(np.diagonal(r, axis1=-2, axis2=-1))[:, None, :]
-    q = q * np.sign(np.linalg.det(q))[:, None, None]
+    """Uniform (Haar) rotations (`_common.random_rotations`), or with `max_angle` rotations
+    by an angle uniform in [0, max_angle] about a uniform axis."""
     if max_angle is None:
-        return q
+        return random_rotations(rng, n)
     axis = rng.standard_normal((n, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     angle = rng.uniform(0, max_angle, n)
-    K = np.zeros((n, 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    K = K - K.transpose(0, 2, 1)
-    return np.eye(3) + np.sin(angle)[:, None, None] * K + (1 - np.cos(angle))[:, None, None] * K @ K
+    return Rotation.from_rotvec(angle[:, None] * axis).as_matrix()
 
 
 def problems(R):
