@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from scipy.spatial.transform import Rotation
-from wahba import angle_between, umeyama, wahba_closed_form, wahba_problems
+from wahba import angle_between, pca_line, umeyama, wahba_closed_form, wahba_problems
 
 import manifold_jax as mj
 
@@ -260,8 +260,7 @@ def _make_line(seed: int, size: int) -> Instances:
     rng = np.random.default_rng(seed)
     centre, direction = 3 * rng.normal(size=(size, 1, 3)), _unit(rng.normal(size=(size, 1, 3)))
     points = centre + 3 * rng.normal(size=(size, 20, 1)) * direction + 0.1 * rng.normal(size=(size, 20, 3))
-    centroid = points.mean(axis=1)
-    principal = np.linalg.svd(points - centroid[:, None], full_matrices=False)[2][:, 0]
+    centroid, principal = pca_line(points)
     start = mj.Line3.from_point_direction(rng.normal(size=(size, 3)), rng.normal(size=(size, 3)))
     near = mj.Line3.from_point_direction(_moved(centroid, rng), _moved(principal, rng))
     return Instances(points, start, near, (centroid, principal))

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from scipy.spatial.transform import Rotation
-from wahba import angle_between, umeyama
+from wahba import angle_between, pca_line, umeyama
 
 import manifold_jax as mj
 
@@ -76,8 +76,7 @@ def test_line_fit_is_pca():
         return mj.least_squares(lambda y, x: y.displacement(x), line, data, throw=False)
 
     sol = _solve_all(solve, start_point, start_direction, points)
-    centroid = points.mean(axis=1)
-    principal = np.linalg.svd(points - centroid[:, None], full_matrices=False)[2][:, 0]
+    centroid, principal = pca_line(points)
     # The PCA line: through the centroid, along the principal direction (either sign).
     tolerance = _solver_tolerance(sol.value.a, sol.value.b)
     angle = np.linalg.norm(np.cross(np.asarray(sol.value.direction), principal), axis=-1)

@@ -1,5 +1,6 @@
 """Wahba problems and their closed-form solution (the SVD oracle), shared by tests: the
-nearest rotation to a matrix, Wahba, Kabsch and Umeyama, all one SVD (`nearest_rotation`)."""
+nearest rotation to a matrix, Wahba, Kabsch and Umeyama, all one SVD (`nearest_rotation`);
+the angle between rotations; and the PCA line, the SVD of centred points."""
 
 from typing import Any
 
@@ -91,6 +92,16 @@ def umeyama(p, q, scale: bool = False, closed_form=nearest_rotation):  # NumPy o
         s = xp.ones(p.shape[:-2], b.dtype)
     translation = q_mean - s[..., None] * xp.einsum("...ij,...j->...i", rotation, p_mean)
     return rotation, s, translation
+
+
+def pca_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """argmin Σ (distance of a point to the line)² over lines, for stacks (..., n, 3) of
+    points (NumPy): the line through the centroid along the top right singular vector
+    of the centred points (PCA). Returns (centroid, unit direction), the direction's
+    sign as the SVD gives it."""
+    centroid = points.mean(axis=-2)
+    direction = np.linalg.svd(points - centroid[..., None, :], full_matrices=False)[2][..., 0, :]
+    return centroid, direction
 
 
 def wahba_cost(rotation, data):
