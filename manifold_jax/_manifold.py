@@ -66,17 +66,17 @@ def is_point(x) -> bool:
     return isinstance(x, AbstractManifold)
 
 
-def _leaves(y: PyTree) -> list:
+def point_leaves(y: PyTree) -> list:
     return jax.tree.leaves(y, is_leaf=is_point)
 
 
-def _leaf_size(leaf) -> int:
+def leaf_size(leaf) -> int:
     if is_point(leaf):
         return math.prod(leaf.batch_shape) * leaf.tangent_dim
     return math.prod(jnp.shape(leaf))
 
 
-def _leaf_tangent_shape(leaf) -> tuple[int, ...]:
+def leaf_tangent_shape(leaf) -> tuple[int, ...]:
     if is_point(leaf):
         return tuple(leaf.batch_shape) + (leaf.tangent_dim,)
     return jnp.shape(leaf)
@@ -91,7 +91,7 @@ def tangent_dim(y: PyTree) -> int:
     5
     ```
     """
-    return sum(_leaf_size(leaf) for leaf in _leaves(y))
+    return sum(leaf_size(leaf) for leaf in point_leaves(y))
 
 
 def tangent_dtype(y: PyTree):
@@ -99,8 +99,8 @@ def tangent_dtype(y: PyTree):
     return jnp.result_type(*[jnp.asarray(x).dtype for x in jax.tree.leaves(y)])
 
 
-def _split(y: PyTree, tangent: Float[Array, " n"]) -> list[Array]:
-    leaves = _leaves(y)
+def split_tangent(y: PyTree, tangent: Float[Array, " n"]) -> list[Array]:
+    leaves = point_leaves(y)
     if tangent.shape != (tangent_dim(y),):
         raise ValueError(
             f"tangent vector of shape {tangent.shape} does not fit this point: expected "
@@ -108,8 +108,8 @@ def _split(y: PyTree, tangent: Float[Array, " n"]) -> list[Array]:
         )
     pieces, start = [], 0
     for leaf in leaves:
-        size = _leaf_size(leaf)
-        pieces.append(tangent[start : start + size].reshape(_leaf_tangent_shape(leaf)))
+        size = leaf_size(leaf)
+        pieces.append(tangent[start : start + size].reshape(leaf_tangent_shape(leaf)))
         start += size
     return pieces
 
@@ -118,7 +118,7 @@ def _retract_with(method: str, y: PyTree, tangent: Float[Array, " n"]) -> PyTree
     leaves, treedef = jax.tree.flatten(y, is_leaf=is_point)
     new_leaves = [
         getattr(leaf, method)(piece) if is_point(leaf) else leaf + piece.astype(jnp.result_type(leaf))
-        for leaf, piece in zip(leaves, _split(y, tangent))
+        for leaf, piece in zip(leaves, split_tangent(y, tangent))
     ]
     return jax.tree.unflatten(treedef, new_leaves)
 
@@ -157,7 +157,7 @@ def step_limit(y: PyTree, tangent: Float[Array, " n"]) -> Float[Array, ""]:
     """The largest t ≤ 1 such that `retract(y, t · tangent)` stays within every leaf's
     trusted chart domain (see `AbstractManifold.step_limit`)."""
     limit = jnp.ones((), dtype=tangent.dtype)
-    for leaf, piece in zip(_leaves(y), _split(y, tangent)):
+    for leaf, piece in zip(point_leaves(y), split_tangent(y, tangent)):
         if is_point(leaf):
             limit = jnp.minimum(limit, leaf.step_limit(piece))
     return limit

@@ -9,6 +9,13 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
 
+def masked_sqrt(s: ArrayLike, positive: ArrayLike) -> Array:
+    """√s where `positive`, 1 elsewhere: for the branch of a `jnp.where` that is used
+    only where `positive` holds, whose unused part must stay finite under
+    differentiation, or its NaN leaks into the gradient."""
+    return jnp.sqrt(jnp.where(positive, s, 1))
+
+
 def safe_sqrt(x: ArrayLike) -> Array:
     """√x where x > 0, else 0, with derivative 0 rather than inf or NaN there (√ has an
     infinite derivative at 0, and a NaN in the untaken branch of a `jnp.where` still

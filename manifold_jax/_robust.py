@@ -14,7 +14,7 @@ to least squares that any start works, the last the loss itself.
 
 - GNC-GM: ρ_μ(s) = μc̄² s / (μc̄² + s), i.e. `GemanMcClure(√μ·a)`; quadratic as
   μ → ∞, the loss at μ = 1; μ₀ = 2 s_max / c̄², then μ ← μ / `MU_FACTOR` until μ = 1.
-- GNC-TLS: the surrogate of `losses._TruncatedQuadraticSurrogate`; convex as μ → 0,
+- GNC-TLS: the surrogate `TruncatedQuadraticSurrogate` below; convex as μ → 0,
   the truncated quadratic as μ → ∞; μ₀ = c̄² / (2 s_max − c̄²), then μ ← `MU_FACTOR`·μ until
   no residual lies in the transition band (the paper's weights are then all 0 or 1).
 
@@ -41,15 +41,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import PyTree
+from jaxtyping import Array, Float, PyTree
 
 from ._least_squares import AbstractChartLeastSquaresSolver
-from ._misc import safe_divide
+from ._misc import masked_sqrt, safe_divide
 from .losses import (
     AbstractLoss,
     GemanMcClure,
     TruncatedQuadratic,
-    _TruncatedQuadraticSurrogate,
     robust_cost,
     squared_norms,
 )
@@ -70,6 +69,40 @@ TLS_MIN_MU = 1e-6
 # on Wahba fits with outliers (GemanMcClure, from the identity): the same fits
 # recovered as with the default tolerance, in several times fewer solver steps.
 STAGE_TOLERANCE = 1e-3
+
+
+class TruncatedQuadraticSurrogate(AbstractLoss):
+    """Yang et al.'s GNC surrogate of the truncated quadratic (GNC-TLS, with r² = s and
+    c̄ = threshold): ρ_μ(s) = s for s ≤ μ/(μ+1) c̄²; 2c̄√(μ(μ+1)) √s − μ(c̄² + s)
+    up to (μ+1)/μ c̄²; c̄² beyond. Convex as μ → 0 (linear in √s over the middle band,
+    which then covers almost everything), the truncated quadratic as μ → ∞."""
+
+    threshold: Float[Array, ""] | float
+    mu: Float[Array, ""] | float
+
+    def _band(self, s):
+        c2 = self.threshold**2
+        inner = s <= self.mu / (self.mu + 1) * c2
+        outer = s >= (self.mu + 1) / self.mu * c2
+        return c2, inner, outer, ~inner & ~outer
+
+    def value(self, s):
+        c2, inner, outer, middle = self._band(s)
+        slope = 2 * self.threshold * jnp.sqrt(self.mu * (self.mu + 1))
+        transition = slope * masked_sqrt(s, middle) - self.mu * (c2 + s)
+        return jnp.where(inner, s, jnp.where(outer, c2, transition))
+
+    def first_derivative(self, s):
+        _, inner, outer, middle = self._band(s)
+        slope = self.threshold * jnp.sqrt(self.mu * (self.mu + 1))
+        transition = slope / masked_sqrt(s, middle) - self.mu
+        return jnp.where(inner, jnp.ones_like(s), jnp.where(outer, jnp.zeros_like(s), transition))
+
+    def second_derivative(self, s):
+        _, _, _, middle = self._band(s)
+        slope = self.threshold * jnp.sqrt(self.mu * (self.mu + 1))
+        root = masked_sqrt(s, middle)
+        return jnp.where(middle, -0.5 * slope / (s * root), jnp.zeros_like(s))
 
 
 class _WithAux(eqx.Module):
@@ -147,7 +180,7 @@ def _graduated_start(fn, solver, loss, y0, args, *, options, max_steps, adjoint)
         c2 = jnp.asarray(loss.threshold, s_max.dtype) ** 2
         excess = 2 * s_max - c2
         mu = jnp.maximum(safe_divide(c2, excess), TLS_MIN_MU)  # (unused when done: no stage runs)
-        surrogate = lambda mu_: _TruncatedQuadraticSurrogate(loss.threshold, mu_)  # noqa: E731
+        surrogate = lambda mu_: TruncatedQuadraticSurrogate(loss.threshold, mu_)  # noqa: E731
         done = excess <= 0
 
     def body(state: _StageState) -> _StageState:

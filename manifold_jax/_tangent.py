@@ -31,11 +31,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, PyTree
 
 from ._manifold import (
-    _leaf_tangent_shape,
-    _split,
     is_point,
+    leaf_tangent_shape,
     retract,
     retract_second_order,
+    split_tangent,
     tangent_dim,
     tangent_dtype,
 )
@@ -49,7 +49,7 @@ def _structured(params: PyTree, flat: Array) -> PyTree:
     """A flat tangent vector at `params` as a pytree: each point → an array of shape
     batch_shape + (tangent_dim,) in its own dtype, each array → its own shape."""
     leaves, treedef = jax.tree.flatten(params, is_leaf=is_point)
-    pieces = [piece.astype(_leaf_dtype(leaf)) for leaf, piece in zip(leaves, _split(params, flat))]
+    pieces = [piece.astype(_leaf_dtype(leaf)) for leaf, piece in zip(leaves, split_tangent(params, flat))]
     return jax.tree.unflatten(treedef, pieces)
 
 
@@ -58,10 +58,10 @@ def _flat(params: PyTree, tangent: PyTree) -> Array:
     points, treedef = jax.tree.flatten(params, is_leaf=is_point)
     pieces = treedef.flatten_up_to(tangent)
     for leaf, piece in zip(points, pieces):
-        if jnp.shape(piece) != _leaf_tangent_shape(leaf):
+        if jnp.shape(piece) != leaf_tangent_shape(leaf):
             raise ValueError(
                 f"a tangent of shape {jnp.shape(piece)} for a parameter whose tangent shape is "
-                f"{_leaf_tangent_shape(leaf)}; use mj.zero_tangent(params) for the structure."
+                f"{leaf_tangent_shape(leaf)}; use mj.zero_tangent(params) for the structure."
             )
     if not pieces:
         return jnp.zeros((0,), tangent_dtype(params))

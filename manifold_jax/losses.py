@@ -32,6 +32,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PyTree, Scalar
 
+from ._misc import masked_sqrt
+
 
 class AbstractLoss(eqx.Module):
     """A robust loss ρ(s) of a residual block's squared norm s ≥ 0, with its first two
@@ -54,12 +56,6 @@ class AbstractLoss(eqx.Module):
         return self.value(s)
 
 
-def _safe_sqrt(s, positive):
-    """√s where `positive`, 1 elsewhere: the unused branch of a `where` must stay finite
-    under differentiation, or its NaN leaks into the gradient."""
-    return jnp.sqrt(jnp.where(positive, s, 1))
-
-
 class Huber(AbstractLoss):
     """Huber's loss, Ceres' `HuberLoss(a)`: quadratic up to |r| = a, linear in |r|
     beyond, so an outlier's pull is bounded (convex).
@@ -72,15 +68,15 @@ class Huber(AbstractLoss):
 
     def value(self, s):
         far = s > self.a**2
-        return jnp.where(far, 2 * self.a * _safe_sqrt(s, far) - self.a**2, s)
+        return jnp.where(far, 2 * self.a * masked_sqrt(s, far) - self.a**2, s)
 
     def first_derivative(self, s):
         far = s > self.a**2
-        return jnp.where(far, self.a / _safe_sqrt(s, far), jnp.ones_like(s))
+        return jnp.where(far, self.a / masked_sqrt(s, far), jnp.ones_like(s))
 
     def second_derivative(self, s):
         far = s > self.a**2
-        root = _safe_sqrt(s, far)
+        root = masked_sqrt(s, far)
         return jnp.where(far, -0.5 * self.a / (s * root), jnp.zeros_like(s))
 
 
@@ -143,40 +139,6 @@ class TruncatedQuadratic(AbstractLoss):
 
     def second_derivative(self, s):
         return jnp.zeros_like(s)
-
-
-class _TruncatedQuadraticSurrogate(AbstractLoss):
-    """Yang et al.'s GNC surrogate of the truncated quadratic (GNC-TLS, with r² = s and
-    c̄ = threshold): ρ_μ(s) = s for s ≤ μ/(μ+1) c̄²; 2c̄√(μ(μ+1)) √s − μ(c̄² + s)
-    up to (μ+1)/μ c̄²; c̄² beyond. Convex as μ → 0 (linear in √s over the middle band,
-    which then covers almost everything), the truncated quadratic as μ → ∞."""
-
-    threshold: Float[Array, ""] | float
-    mu: Float[Array, ""] | float
-
-    def _band(self, s):
-        c2 = self.threshold**2
-        inner = s <= self.mu / (self.mu + 1) * c2
-        outer = s >= (self.mu + 1) / self.mu * c2
-        return c2, inner, outer, ~inner & ~outer
-
-    def value(self, s):
-        c2, inner, outer, middle = self._band(s)
-        slope = 2 * self.threshold * jnp.sqrt(self.mu * (self.mu + 1))
-        transition = slope * _safe_sqrt(s, middle) - self.mu * (c2 + s)
-        return jnp.where(inner, s, jnp.where(outer, c2, transition))
-
-    def first_derivative(self, s):
-        _, inner, outer, middle = self._band(s)
-        slope = self.threshold * jnp.sqrt(self.mu * (self.mu + 1))
-        transition = slope / _safe_sqrt(s, middle) - self.mu
-        return jnp.where(inner, jnp.ones_like(s), jnp.where(outer, jnp.zeros_like(s), transition))
-
-    def second_derivative(self, s):
-        _, _, _, middle = self._band(s)
-        slope = self.threshold * jnp.sqrt(self.mu * (self.mu + 1))
-        root = _safe_sqrt(s, middle)
-        return jnp.where(middle, -0.5 * slope / (s * root), jnp.zeros_like(s))
 
 
 # -- residual blocks ------------------------------------------------------------------

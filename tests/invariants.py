@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import manifold_jax as mj
-from manifold_jax._manifold import _leaf_tangent_shape, _leaves, is_point, retract_second_order
+from manifold_jax._manifold import is_point, leaf_tangent_shape, point_leaves, retract_second_order
 
 # -- numpy oracles of geometry, from the raw fields only ------------------------------
 
@@ -234,9 +234,9 @@ def sample_tangent(y, rng: np.random.Generator, mode: str) -> np.ndarray:
     blocks at norm radius − margin, the rest normal.
     """
     pieces = []
-    for leaf in _leaves(y):
+    for leaf in point_leaves(y):
         spec, dtype = _spec(leaf), jnp.result_type(*jax.tree.leaves(leaf))
-        shape = _leaf_tangent_shape(leaf)
+        shape = leaf_tangent_shape(leaf)
         tangent = rng.normal(size=shape)
         k = spec.rotation_dims
         if k:
@@ -296,7 +296,7 @@ def geometry(y) -> np.ndarray:
 
 def stacked_geometry(ys, n: int) -> np.ndarray:
     """The geometry of `n` points stacked on a leading axis: shape (n, size)."""
-    return np.concatenate([_spec(leaf).geometry(leaf).reshape(n, -1) for leaf in _leaves(ys)], axis=1)
+    return np.concatenate([_spec(leaf).geometry(leaf).reshape(n, -1) for leaf in point_leaves(ys)], axis=1)
 
 
 def rounding(dtype) -> float:
@@ -328,12 +328,12 @@ def _tangent_tolerance(y, tangent: jnp.ndarray, mode: str, dtype) -> np.ndarray:
     and with it the direction of ω — is fixed only by the quaternion components w, z of
     R0ᵀR1, of size (radius − |ω|)/2 (measured: errors ≈ 2.5 eps/(radius − |ω|))."""
     pieces = []
-    for leaf in _leaves(y):
+    for leaf in point_leaves(y):
         spec = _spec(leaf)
         condition = 1.0
         if mode == "boundary" and spec.point_cut_locus:
             condition = 1.0 / boundary_margin(leaf, dtype)
-        size = math.prod(_leaf_tangent_shape(leaf))
+        size = math.prod(leaf_tangent_shape(leaf))
         pieces.append(np.full(size, rounding(dtype) * condition))
     return np.concatenate(pieces) * (1 + np.abs(np.asarray(tangent)))
 
@@ -371,7 +371,7 @@ def round_trips(y, rng, dtype) -> dict:
     local = np.asarray(_local_rows(y, _stack(y, *[_row(points, i) for i in range(4)], _row(targets, 3))))
     batched = [
         (leaf, other)
-        for leaf, other in zip(_leaves(y), _leaves(_resample(y, rng, dtype)))
+        for leaf, other in zip(point_leaves(y), point_leaves(_resample(y, rng, dtype)))
         if is_point(leaf) and leaf.batch_shape
     ]
     return {
@@ -382,7 +382,7 @@ def round_trips(y, rng, dtype) -> dict:
         "targets": targets,
         "retract_local": _retract_rows(y, local[2:6]),
         "vmap": [
-            _leaf_vmap(leaf, other, (rng.normal(size=_leaf_tangent_shape(leaf)) * 0.5).astype(dtype))
+            _leaf_vmap(leaf, other, (rng.normal(size=leaf_tangent_shape(leaf)) * 0.5).astype(dtype))
             for leaf, other in batched
         ],
     }

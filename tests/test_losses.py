@@ -20,7 +20,7 @@ from wahba import angle_between
 import manifold_jax as mj
 from manifold_jax._chart import residual_jacobian_aux
 from manifold_jax._least_squares import _gauss_newton_model
-from manifold_jax.losses import _TruncatedQuadraticSurrogate
+from manifold_jax._robust import TruncatedQuadraticSurrogate
 
 L = mj.losses
 ONE_DEGREE = np.pi / 180
@@ -32,14 +32,14 @@ def _losses(scale):
         L.Cauchy(scale),
         L.GemanMcClure(scale),
         L.TruncatedQuadratic(scale),
-        _TruncatedQuadraticSurrogate(scale, 0.3),
-        _TruncatedQuadraticSurrogate(scale, 5.0),
+        TruncatedQuadraticSurrogate(scale, 0.3),
+        TruncatedQuadraticSurrogate(scale, 5.0),
     ]
 
 
 def _kinks(loss):
     """Where ρ is not twice differentiable (no finite-difference test there)."""
-    if isinstance(loss, _TruncatedQuadraticSurrogate):
+    if isinstance(loss, TruncatedQuadraticSurrogate):
         c2, mu = loss.threshold**2, loss.mu
         return [mu / (mu + 1) * c2, (mu + 1) / mu * c2]
     if isinstance(loss, (L.Huber, L.TruncatedQuadratic)):
@@ -76,10 +76,10 @@ def test_surrogate_limits():
     # GNC-TLS: ρ_μ → the truncated quadratic as μ → ∞, → 2c̄√(μ s) (convex in r) as μ → 0.
     s = jnp.linspace(0.0, 3.0, 31)
     c = 0.8
-    np.testing.assert_allclose(_TruncatedQuadraticSurrogate(c, 1e8)(s), L.TruncatedQuadratic(c)(s), atol=1e-3)
+    np.testing.assert_allclose(TruncatedQuadraticSurrogate(c, 1e8)(s), L.TruncatedQuadratic(c)(s), atol=1e-3)
     mu = 1e-8
     np.testing.assert_allclose(
-        _TruncatedQuadraticSurrogate(c, mu)(s[1:]) / np.sqrt(mu), 2 * c * np.sqrt(s[1:]), rtol=1e-3
+        TruncatedQuadraticSurrogate(c, mu)(s[1:]) / np.sqrt(mu), 2 * c * np.sqrt(s[1:]), rtol=1e-3
     )
 
 
