@@ -301,7 +301,8 @@ def batch_minimise(
         transfer; unmeasured here). On CPU the cost follows the iterations run, so
         fixed steps never won there: at `max_steps` equal to the slowest problem's
         steps they cost what the `while_loop` costs, and more beyond
-        (`python benchmarks/batch_throughput.py`, benchmarks/NOTES.md).
+        (measured by `python benchmarks/batch_throughput.py`, whose figures are not kept in
+        benchmarks/NOTES.md: run it on the machine at hand).
 
     **Returns:**
 
