@@ -1,7 +1,7 @@
 """Objectives with no closed form: robust rotation fits with 20 % outliers, and the
 paper's eq. 5.
 
-    python benchmarks/robust.py [--quick]
+    python benchmarks/robust.py [--quick] [--only WORDS]
 
 Problems: n = 20 pairs, unit v, u = R_true v + 0.01·noise, uniform random R_true,
 start at the identity, float64.
@@ -10,8 +10,10 @@ start at the identity, float64.
   (δ = 0.1) on |u − R v|, with 20 % of the u replaced by random unit vectors;
 - the paper's eq. 5, maximise Σ (uᵀ R v)², with the sign of each u random (an
   objective blind to the sign of the correspondences; no SVD solves it), also with
-  `mj.multistart` from `mj.SO3.covering(K)` and BFGS from the same K starts (the best
-  of the K kept), K in MULTISTART_K;
+  `mj.multistart(..., batched=True)` from `mj.SO3.covering(K)` (the N problems × K
+  starts in chunks, each stopping at its own slowest solve), `mj.multistart` vmapped
+  over the problems as a user might write it (one loop for all N·K solves), and BFGS
+  from the same K starts (the best of the K kept), K in MULTISTART_K;
 - a similarity fitted with a raw scale, min Σ|u − s R v − t|² over (SO3, s, t) from
   (identity, 1, 0): 15 points, s = e^U(−1, 1), noise 0.05; a spurious local minimum at
   s < 0 with the rotation turned by π. Success: s within 1e-6 of Umeyama's closed form.
@@ -24,6 +26,8 @@ benchmarks/results/robust[_quick].{json,png}.
 """
 
 import time
+from collections.abc import Callable
+from typing import NamedTuple
 
 from _common import (
     best_times,
@@ -50,6 +54,15 @@ from _robust_losses import loss_rows  # noqa: E402
 PAIRS, NOISE, OUTLIERS = 20, 0.01, 0.2
 SIGMA, DELTA = 0.5, 0.1
 MULTISTART_K = (12, 24)
+
+
+class Batched(NamedTuple):
+    """A method that takes all N problems' data at once (`run_solvers` jits it as it
+    is, instead of vmapping it over the problems)."""
+
+    solve: Callable
+
+
 SIMILARITY_POINTS, SIMILARITY_NOISE = 15, 0.05
 
 
@@ -125,17 +138,20 @@ def solvers(cost, maximise: bool, dtype) -> dict:
     }
     if maximise:  # eq. 5: the objective with several local optima
         for k in MULTISTART_K:
-            methods[f"mj multistart K={k}"] = newton_multistart(cost, mj.SO3.covering(k, dtype=dtype), maximise)
+            starts = mj.SO3.covering(k, dtype=dtype)
+            methods[f"mj multistart K={k}"] = newton_multistart(cost, starts, maximise, batched=True)
+            if k == MULTISTART_K[0]:
+                methods[f"mj multistart K={k}, vmapped"] = newton_multistart(cost, starts, maximise)
             methods[f"BFGS, best of K={k}"] = bfgs_multistart(minimised, mj.SO3.covering(k, dtype=dtype).log())
     return methods
 
 
-def newton_multistart(cost, starts, maximise: bool):
+def newton_multistart(cost, starts, maximise: bool, batched: bool = False):
     def solve(args):
-        sol = mj.multistart(cost, starts, args, maximise=maximise, throw=False)
+        sol = mj.multistart(cost, starts, args, maximise=maximise, throw=False, batched=batched)
         return sol.value.as_matrix(), sol.stats["num_steps"]
 
-    return solve
+    return Batched(solve) if batched else solve
 
 
 def best_index(values, successful):
@@ -189,10 +205,10 @@ def similarity_solvers(dtype) -> dict:
             if k is None:
                 sol = mj.minimise(similarity_cost, jax.tree.map(lambda x: x[0], starts(1)), args, throw=False)
             else:
-                sol = mj.multistart(similarity_cost, starts(k), args, throw=False)
+                sol = mj.multistart(similarity_cost, starts(k), args, throw=False, batched=True)
             return sol.value[1], sol.stats["num_steps"]
 
-        return solve
+        return solve if k is None else Batched(solve)
 
     def flat_cost(x, args):  # (rotation vector, s, t) for BFGS
         return similarity_cost((mj.SO3.exp(x[:3]), x[3], x[4:]), args)
@@ -248,11 +264,12 @@ def similarity_rows(options, n: int, dtype) -> list[dict]:
 
 
 def run_solvers(methods: dict, args, options) -> tuple[dict, dict]:
-    """Each method jitted and vmapped over the problems: {name: (answer, steps, first
-    call s)} and {name: best time s}, the timing repeats interleaved."""
+    """Each method jitted and vmapped over the problems (a `Batched` one jitted as it
+    is): {name: (answer, steps, first call s)} and {name: best time s}, the timing
+    repeats interleaved."""
     calls, results = {}, {}
     for name, solve in methods.items():
-        fn = jax.jit(jax.vmap(solve))
+        fn = jax.jit(solve.solve) if isinstance(solve, Batched) else jax.jit(jax.vmap(solve))
         start = time.perf_counter()
         answer, steps = block(fn(args))
         first = time.perf_counter() - start
@@ -313,7 +330,7 @@ COLUMNS = [
 ]
 
 
-def plot(rows: list[dict], n: int, info: dict, quick: bool) -> None:
+def plot(rows: list[dict], n: int, info: dict, quick: bool, name: str = "robust") -> None:
     plt = figure()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     objectives = list(dict.fromkeys(r["objective"] for r in rows))
@@ -333,11 +350,23 @@ def plot(rows: list[dict], n: int, info: dict, quick: bool) -> None:
     axes[1].set_ylabel("% within 0.05 rad of R_true")
     axes[1].legend(fontsize=8)
     fig.suptitle(f"robust / eq. 5 fits, N={n}, float64 — {info['machine']}", fontsize=9)
-    save_figure(fig, "robust", quick)
+    save_figure(fig, name, quick)
 
 
 def main():
-    options = parse_args((__doc__ or "").partition("\n")[0])
+    options = parse_args(
+        (__doc__ or "").partition("\n")[0],
+        lambda parser: parser.add_argument(
+            "--only",
+            default="",
+            help="comma-separated substrings of the sections to run ('eq. 5', 'similarity', 'loss')",
+        ),
+    )
+    only = [word.strip().lower() for word in options.only.split(",") if word.strip()]
+
+    def chosen(section: str) -> bool:
+        return not only or any(word in section.lower() for word in only)
+
     # Smaller than wahba.py's 10⁴: the slowest solvers here take milliseconds per fit.
     n = 500 if options.quick else 2000
     dtype = jnp.float64
@@ -352,17 +381,22 @@ def main():
         dtype="float64",
         start="identity",
     )
+    info["only"] = options.only
     rows = []
-    for objective in OBJECTIVES:
+    for objective in filter(chosen, OBJECTIVES):
         rows += objective_rows(objective, n, dtype, options)
         print(f"  done {objective}", flush=True)
-    rows += similarity_rows(options, n, dtype)
-    print("  done similarity", flush=True)
-    rows += loss_rows(options, n, dtype)  # mj.losses and GNC against BFGS: _robust_losses.py
+    if chosen("similarity"):
+        rows += similarity_rows(options, n, dtype)
+        print("  done similarity", flush=True)
+    if chosen("robust losses"):
+        rows += loss_rows(options, n, dtype)  # mj.losses and GNC against BFGS: _robust_losses.py
     print()
     print_table(rows, COLUMNS)
-    write_json("robust", options.quick, {"setup": info, "rows": rows})
-    plot(rows, n, info, options.quick)
+    # A run of some sections only keeps the whole run's results.
+    name = "robust_only" if only else "robust"
+    write_json(name, options.quick, {"setup": info, "rows": rows})
+    plot(rows, n, info, options.quick, name)
 
 
 if __name__ == "__main__":
