@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
-from jaxtyping import Array, ArrayLike, Float, Int, Scalar
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Scalar
 
 from . import _quaternion as quaternion
 from ._se3 import SE3
@@ -160,6 +160,41 @@ class PoseGraph(eqx.Module):
             if asym > 1e3 * np.finfo(x.dtype).eps * max(np.abs(x).max(initial=0.0), 1.0):
                 raise ValueError("PoseGraph: `information` matrices must be symmetric.")
         self.information = info
+
+
+def block_colouring(graph: RotationGraph | PoseGraph) -> Bool[Array, "C K"]:
+    """A colouring of the graph's vertices in which no edge joins two of one colour,
+    as the one-hot rows the solver's preconditioner takes:
+
+        mj.minimise(cost, start, graph, options={"block_colouring": block_colouring(graph)})
+
+    The Hessian of a cost summed over edges couples vertex i to vertex j only through
+    edges (i, j), so probing it with e_a in every vertex of one colour returns each of
+    those vertices' own diagonal block exactly: the operator path's block-Jacobi
+    preconditioner is then exact in b·C Hessian-vector products (b = 3 or 6) instead
+    of estimated (`manifold_jax/_steihaug.py`). The answer, `successful` and the
+    derivatives do not depend on it; only the CG iterations do.
+
+    Greedy, vertices taken by decreasing degree (Welsh–Powell), so C ≤ the largest
+    degree + 1; the graph's edges must be concrete (NumPy work, once per graph).
+
+    **Returns:** a boolean array of shape (C, K), one True per column.
+    """
+    if not (_concrete(graph.i) and _concrete(graph.j)):
+        raise ValueError("block_colouring: the graph's edges must be concrete (call it outside jax.jit).")
+    k = graph.num_nodes
+    i, j = np.asarray(graph.i), np.asarray(graph.j)
+    ends, others = np.concatenate([i, j]), np.concatenate([j, i])
+    order = np.argsort(ends, kind="stable")
+    starts = np.searchsorted(ends[order], np.arange(k + 1))
+    neighbours = others[order]
+    colour = np.full(k, -1)
+    for vertex in np.argsort(-np.diff(starts), kind="stable"):
+        taken = colour[neighbours[starts[vertex] : starts[vertex + 1]]]
+        free = np.ones(len(taken) + 2, dtype=bool)
+        free[taken[(taken >= 0) & (taken < len(free))]] = False
+        colour[vertex] = int(np.argmax(free))
+    return jnp.asarray(colour[None, :] == np.arange(colour.max(initial=0) + 1)[:, None])
 
 
 # -- residuals and costs ------------------------------------------------------------------

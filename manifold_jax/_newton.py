@@ -61,7 +61,11 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
     its steps would pass; the dense path sees every eigenvalue. A singular H with
     no slope along its null space (a gauge freedom: rotation averaging's global
     rotation) converges as on the dense path. `sol.stats` then has no `hessian`, and
-    `min_eigenvalue`/`max_eigenvalue` are Lanczos estimates.
+    `min_eigenvalue`/`max_eigenvalue` are Lanczos estimates. The preconditioner's
+    blocks are exact when the solve's `options` carry `"block_colouring"`, a colouring
+    of the variables in which no two of one colour are coupled
+    (`mj.objectives.block_colouring(graph)` for a graph's costs); only CG's speed
+    depends on them.
 
     **Arguments:**
 

@@ -46,7 +46,7 @@ from ._steihaug import (
     block_index,
     chart_hvp,
     lanczos_extremes,
-    random_sign_weights,
+    probe_weights,
     steihaug,
 )
 from ._trust_region import (
@@ -253,10 +253,10 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         floor = jnp.minimum(floor, jnp.sqrt(tolerance))
         return (newton_norm <= floor) & (newton_norm >= _FLOOR_SHRINK * previous_newton_norm)
 
-    def _dense_plan(self, fn, y, args, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
+    def _dense_plan(self, fn, y, args, options, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
         """Steps 2–3 from the dense model: diagonalise H once and read off the Newton
         step, the evidence of a minimum and the trust-region step."""
-        del fn, args
+        del fn, args, options
         spectrum = model_spectrum(grad, hessian, 1 + self.norm(y))
         newton_norm = self.norm(newton_step(spectrum))
         at_floor = self._at_rounding_floor(
@@ -270,7 +270,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         decrease = model_decrease(grad, hessian, proposed)
         return _Plan(converged, newton_norm, proposed, is_newton, decrease, jnp.array(True))
 
-    def _operator_plan(self, fn, y, args, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
+    def _operator_plan(self, fn, y, args, options, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
         """Steps 2–3 from products H·v only (`_steihaug.py`), with the dense path's
         semantics: the step is the Steihaug–Toint CG step; the Newton step is that CG
         solution when it ends inside the region with its residual test met and no
@@ -283,13 +283,16 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         independent of g covers another Krylov space, and its smallest Ritz value is
         an upper bound on λmin(H) that converges to it, not a certificate. The dense
         path's evidence uses every eigenvalue.
+
+        The block-Jacobi preconditioner's blocks are exact when `options` carries a
+        colouring of the blocks (`probe_weights`), else estimated.
         """
         del hessian
         n = grad.shape[0]
         length = 1 + self.norm(y)
         _, hvp = chart_hvp(fn, y, args)
         index = block_index(y)
-        blocks = block_diagonal(hvp, index, random_sign_weights(index.shape[0], dtype=grad.dtype), n, grad.dtype)
+        blocks = block_diagonal(hvp, index, probe_weights(options, index.shape[0], grad.dtype), n, grad.dtype)
         curvature_scale = jnp.max(jnp.abs(blocks), initial=0.0)
         result = steihaug(
             hvp,
@@ -364,7 +367,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         return plan.converged | stalled | stuck | ~model_finite, result
 
     def step(self, fn, y, args, options, state: ChartSolverState, tags):
-        del options, tags
+        del tags
         f_eval, grad_eval, hessian_eval, aux_eval = self.model(fn, state.y_eval, args)
         finite = jnp.isfinite(f_eval) & jnp.all(jnp.isfinite(grad_eval)) & jnp.all(jnp.isfinite(hessian_eval))
 
@@ -383,7 +386,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         # them pure). From a dense H, or from products H·v only (`uses_operator`).
         dtype, tolerance = self._tolerance(y, f.dtype)
         plan = self._operator_plan if self.uses_operator(grad.shape[0]) else self._dense_plan
-        plan = plan(fn, y, args, grad, hessian, radius, state, dtype, tolerance)
+        plan = plan(fn, y, args, options, grad, hessian, radius, state, dtype, tolerance)
         model_finite = model_finite & plan.finite
         proposed = jnp.where(model_finite, plan.proposed, 0)
 

@@ -37,7 +37,10 @@ averages over `rounds`: each block's own contribution H_ii e_a is exact (the sig
 squares to 1), the coupling terms have mean zero and shrink like 1/√rounds, at
 b·rounds products per step. When the caller knows a colouring of the blocks (no two
 blocks of a colour coupled), the same function with one-hot weights gives the blocks
-exactly in b·(number of colours) products.
+exactly in b·(number of colours) products: `options={"block_colouring": ...}` passes
+one to the solver (`probe_weights`; `mj.objectives.block_colouring` colours a graph).
+On pose graphs the exact blocks make CG converge in far fewer iterations than the
+estimates do (benchmarks/NOTES.md, "Coupled problems").
 """
 
 from collections.abc import Callable
@@ -104,6 +107,26 @@ def random_sign_weights(num_blocks: int, rounds: int = _PROBE_ROUNDS, dtype=jnp.
     """`rounds` rows of independent ±1 per block (fixed seed: every step, every run the same)."""
     signs = jax.random.rademacher(jax.random.key(0), (rounds, num_blocks))
     return signs.astype(dtype)
+
+
+def probe_weights(options: dict | None, num_blocks: int, dtype) -> Float[Array, "r K"]:
+    """The probe weights of `block_diagonal` for a solve's `options`: the one-hot rows
+    of `options["block_colouring"]` (C, K) when given, exact blocks in b·C products;
+    else `random_sign_weights`, an estimate in b·`_PROBE_ROUNDS` products.
+
+    A colouring that couples two blocks of one colour gives wrong blocks, which only
+    slows CG down: the preconditioner never changes the step CG converges to, its
+    convergence test or the acceptance of a step."""
+    colouring = None if options is None else options.get("block_colouring")
+    if colouring is None:
+        return random_sign_weights(num_blocks, dtype=dtype)
+    colouring = jnp.asarray(colouring)
+    if colouring.ndim != 2 or colouring.shape[1] != num_blocks:
+        raise ValueError(
+            f'options["block_colouring"] must have shape (colours, {num_blocks}), one column per '
+            f"variable block of the point (`mj.objectives.block_colouring`); got {colouring.shape}."
+        )
+    return colouring.astype(dtype)
 
 
 def block_diagonal(

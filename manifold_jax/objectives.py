@@ -309,6 +309,7 @@ def wahba_cost(rotation: SO3, data: WahbaData) -> Float[Scalar, "*batch"]:
 from ._coupled import (  # noqa: E402
     PoseGraph as PoseGraph,
     RotationGraph as RotationGraph,
+    block_colouring as block_colouring,
     chordal_initialisation as chordal_initialisation,
     pose_graph_cost as pose_graph_cost,
     pose_graph_initialisation as pose_graph_initialisation,

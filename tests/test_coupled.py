@@ -10,6 +10,7 @@ import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 import scipy.linalg
 from hypothesis import given, settings
@@ -22,6 +23,7 @@ from manifold_jax._coupled import (
     PoseGraph,
     RotationGraph,
     _se3_log,
+    block_colouring,
     chordal_initialisation,
     pose_graph_cost,
     pose_graph_initialisation,
@@ -308,6 +310,62 @@ def test_noisy_rotation_averaging_solves_to_a_stationary_point():
 
 
 # -- graphs ---------------------------------------------------------------------------------
+
+
+@SETTINGS
+@given(k=st.integers(2, 40), extra=st.integers(0, 120), seed=st.integers(0, 2**16))
+def test_block_colouring_is_a_proper_colouring(k, extra, seed):
+    i, j = random_graph(np.random.default_rng(seed), k, extra)
+    graph = RotationGraph(i, j, mj.SO3.identity((len(i),)))
+    one_hot = np.asarray(block_colouring(graph))
+    assert one_hot.dtype == bool and one_hot.shape[1] == k
+    assert np.all(one_hot.sum(0) == 1), "every vertex exactly one colour"
+    colour = one_hot.argmax(0)
+    assert np.all(colour[i] != colour[j]), "an edge joins two vertices of one colour"
+    assert np.all(one_hot.any(1)), "no empty colour"
+    degree = np.bincount(np.concatenate([i, j]), minlength=k)
+    assert one_hot.shape[0] <= degree.max() + 1  # greedy's bound
+
+
+def test_block_colouring_gives_the_exact_blocks_and_the_same_solve():
+    """With the colouring the operator path's diagonal blocks are those of the dense
+    chart Hessian; the solve ends at the same minimum, successful, in no more CG work."""
+    from manifold_jax._steihaug import block_diagonal, block_index, chart_hvp, probe_weights
+
+    truth, graph, poses, _, _ = pose_problem(3, k=12, extra=14, noise=0.05)
+    colouring = block_colouring(graph)
+    assert colouring.shape[0] < graph.num_nodes
+    start = pose_graph_initialisation(graph)
+    index = block_index(start)
+    n = 6 * graph.num_nodes
+
+    @jax.jit
+    def blocks(y, g):
+        _, _, hessian = mj.value_grad_hessian(pose_graph_cost, y, g)
+        _, hvp = chart_hvp(lambda y_, a: (pose_graph_cost(y_, a), None), y, g)
+        weights = probe_weights({"block_colouring": colouring}, index.shape[0], jnp.float64)
+        return hessian, block_diagonal(hvp, index, weights, n, jnp.float64)
+
+    hessian, exact = blocks(start, graph)
+    dense_blocks = np.stack([np.asarray(hessian)[b][:, b] for b in index])
+    np.testing.assert_allclose(exact, dense_blocks, atol=1e-9 * np.abs(dense_blocks).max())
+
+    solve = jax.jit(
+        lambda y, g, options: mj.minimise(
+            pose_graph_cost, y, g, solver=mj.Newton(hessian="operator"), options=options, throw=False, compress=False
+        )
+    )
+    plain, coloured = solve(start, graph, None), solve(start, graph, {"block_colouring": colouring})
+    assert plain.result == optx.RESULTS.successful and coloured.result == optx.RESULTS.successful
+    np.testing.assert_allclose(coloured.stats["value"], plain.stats["value"], rtol=1e-12)
+    # The same minimum up to the gauge (one rigid motion of all poses): compare relative poses.
+    relative = lambda p: np.linalg.inv(matrices_of(p)[0]) @ matrices_of(p)
+    np.testing.assert_allclose(relative(coloured.value), relative(plain.value), atol=1e-7)
+
+    with pytest.raises(ValueError, match="block_colouring"):
+        solve(start, graph, {"block_colouring": colouring[:, :-1]})
+    with pytest.raises(ValueError, match="concrete"):
+        jax.jit(block_colouring)(graph)
 
 
 def test_graph_constructors_refuse_bad_input():
