@@ -1,13 +1,14 @@
 """Coupled problems against the real tools: pose-graph optimisation of the g2o files of
 `benchmarks/datasets.py` and rotation averaging of its `rotations_{K}.npz`, by GTSAM's
 Levenberg–Marquardt, scipy's `least_squares` with a sparse Jacobian (pose graphs only)
-and `mj.minimise`, all from the same documented initialisation
-(`mj.objectives.pose_graph_initialisation`, resp. `chordal_initialisation`).
+and `mj.minimise` (its preconditioner's blocks made exact by the graph's
+`mj.objectives.block_colouring`, passed in `options`), all from the same documented
+initialisation (`mj.objectives.pose_graph_initialisation`, resp. `chordal_initialisation`).
 
     python benchmarks/datasets.py --out benchmarks/data          # the data, once (seconds)
     python benchmarks/coupled.py --quick                         # a 40-pose sphere and 200 rotations
     python benchmarks/coupled.py --only sphere_1000 grid_1000    # names in --data
-    python benchmarks/coupled.py --only rotations_10000 --solvers gtsam mj
+    python benchmarks/coupled.py --only rotations_local_10000 --solvers gtsam mj
     python benchmarks/coupled.py --readme                        # the table of all recorded rows
 
 What is measured, per (dataset, solver), each in a FRESH Python subprocess (so that
@@ -184,9 +185,22 @@ def _mj(problem: dict):
 
     import manifold_jax as mj
 
+    # The graph's colouring makes the preconditioner's diagonal blocks exact
+    # (mj.objectives.block_colouring); NumPy work, once per graph, timed on its own.
+    t = time.perf_counter()
+    colouring = mj.objectives.block_colouring(problem["graph"])
+    colouring_s = time.perf_counter() - t
+    options = {"block_colouring": colouring}
+
     def run():
         sol = mj.minimise(
-            problem["fn"], problem["start"], problem["graph"], solver=MJ_SOLVER, throw=False, compress=False
+            problem["fn"],
+            problem["start"],
+            problem["graph"],
+            solver=MJ_SOLVER,
+            throw=False,
+            compress=False,
+            options=options,
         )
         jax.block_until_ready(sol.value)
         return {
@@ -197,6 +211,8 @@ def _mj(problem: dict):
             "min_eigenvalue": float(sol.stats["min_eigenvalue"]),
             "successful": bool(sol.result == optx.RESULTS.successful),
             "tangent_dim": int(mj.tangent_dim(problem["start"])) if hasattr(mj, "tangent_dim") else None,
+            "colours": int(colouring.shape[0]),
+            "colouring_s": colouring_s,
         }
 
     return run
@@ -501,7 +517,7 @@ def readme_table(rows: list[dict]) -> str:
 def main():
     parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument("--data", type=Path, default=DATA)
-    parser.add_argument("--only", nargs="+", default=["sphere_1000", "grid_1000", "rotations_10000"])
+    parser.add_argument("--only", nargs="+", default=["sphere_1000", "grid_1000", "rotations_local_10000"])
     parser.add_argument("--solvers", nargs="+", default=["gtsam", "scipy", "mj"], choices=["gtsam", "scipy", "mj"])
     parser.add_argument("--repeats", type=int, default=2, help="calls per solver (the first compiles)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per (dataset, solver) subprocess")

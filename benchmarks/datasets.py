@@ -18,6 +18,11 @@ writes into DIR (default benchmarks/data, git-ignored):
     measurements: a random spanning chain plus distinct random pairs; keys `i`, `j`,
     `wxyz` (the measurements R_ij ≈ R_i⁻¹ R_j, scalar first), `weights`, `truth_wxyz`,
     `sigma`. `load_rotations(path)` returns (graph, truth).
+- `rotations_local_{K}.npz`: the same with a local view graph, as in structure from
+    motion: camera centres uniform in the unit square, the 10 K closest pairs. A random
+    graph is an expander, whose sparse elimination fills in to a dense 3K × 3K factor
+    (GTSAM's LM did not finish one at K = 10⁴); a local one has small separators, and a
+    smaller spectral gap, which makes it the harder of the two for conjugate gradients.
 - `{name}_truth.npz` for each g2o file: the true poses (`wxyz`, `translation`).
 
 Every measurement is the true relative motion composed with Exp(ξ), ξ ~ N(0, Σ) in
@@ -175,10 +180,13 @@ def grid(out: Path, shape: tuple[int, int, int], seed: int) -> Path:
 # -- rotation averaging ----------------------------------------------------------------------
 
 
-def rotations(out: Path, k: int, seed: int, edges_per_vertex: int = 10) -> Path:
+def rotations(out: Path, k: int, seed: int, edges_per_vertex: int = 10, local: bool = False) -> Path:
     rng = np.random.default_rng(seed)
     m = edges_per_vertex * k
     truth = Rotation.random(k, rng=rng)
+    if local:
+        i, j = _local_pairs(rng, k, m)
+        return _write_rotations(out / f"rotations_local_{k}.npz", rng, truth, i, j)
     chain = rng.permutation(k)
     i, j = [chain[:-1]], [chain[1:]]
     have = set(zip(np.minimum(chain[:-1], chain[1:]).tolist(), np.maximum(chain[:-1], chain[1:]).tolist()))
@@ -197,10 +205,35 @@ def rotations(out: Path, k: int, seed: int, edges_per_vertex: int = 10) -> Path:
         i.append(keep[:, 0])
         j.append(keep[:, 1])
         needed -= len(keep)
-    i, j = np.concatenate(i), np.concatenate(j)
+    return _write_rotations(out / f"rotations_{k}.npz", rng, truth, np.concatenate(i), np.concatenate(j))
+
+
+def _local_pairs(rng, k: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The m closest pairs of k camera centres uniform in the unit square: a view graph
+    whose edges join nearby views, as in structure from motion, where a random graph
+    joins any two. Raises if the graph is not connected (it is, for the seeds used)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    centres = rng.uniform(size=(k, 2))
+    distance, neighbour = cKDTree(centres).query(centres, k=2 * m // k + 2)
+    a = np.repeat(np.arange(k), neighbour.shape[1] - 1)
+    b, d = neighbour[:, 1:].ravel(), distance[:, 1:].ravel()
+    pairs, first = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], -1), axis=0, return_index=True)
+    pairs = pairs[np.argsort(d[first], kind="stable")[:m]]
+    if len(pairs) < m:
+        raise ValueError(f"only {len(pairs)} neighbour pairs for {m} edges")
+    graph = coo_matrix((np.ones(m), (pairs[:, 0], pairs[:, 1])), shape=(k, k))
+    if connected_components(graph, directed=False)[0] != 1:
+        raise ValueError("the local view graph is not connected; choose another seed")
+    return pairs[:, 0], pairs[:, 1]
+
+
+def _write_rotations(path: Path, rng, truth, i: np.ndarray, j: np.ndarray) -> Path:
+    m = len(i)
     noise = Rotation.from_rotvec(SIGMA_AVERAGING * rng.normal(size=(m, 3)))
     measured = truth[i].inv() * truth[j] * noise  # pyright: ignore[reportArgumentType]  # scipy's Rotation.__getitem__ is annotated int | slice but takes index arrays, as documented
-    path = out / f"rotations_{k}.npz"
     np.savez(
         path,
         i=i,
@@ -247,6 +280,9 @@ def main():
     if 10000 in args.sizes:
         start = time.perf_counter()
         path = rotations(args.out, 10000, seed=args.seed + 2)
+        print(f"{path}  ({time.perf_counter() - start:.1f} s)")
+        start = time.perf_counter()
+        path = rotations(args.out, 10000, seed=args.seed + 3, local=True)
         print(f"{path}  ({time.perf_counter() - start:.1f} s)")
 
 
