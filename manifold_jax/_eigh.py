@@ -119,9 +119,78 @@ def _eigh_3x3(matrix: Float[Array, "3 3"]) -> tuple[Float[Array, " 3"], Float[Ar
     return eigenvalues, eigenvectors
 
 
+# Up to this size the solvers' matrices are diagonalised by `_jacobi_eigh`, in plain
+# JAX: under `vmap` jaxlib 0.10's LAPACK kernels split a large batch over XLA's
+# intra-op thread pool and wait inside it (`jax::ParallelBatchMap`), and a vmapped
+# solve of 1024 SE(3) fits hung there for good (every thread parked; reproduced with
+# `mj.least_squares` after `mj.batch_minimise`, benchmarks/NOTES.md, "Benchmark suite").
+# Larger matrices (dense paths up to `_newton.OPERATOR_THRESHOLD`) keep LAPACK.
+JACOBI_MAX_SIZE = 8
+# The most cyclic sweeps. Jacobi converges quadratically once the off-diagonal is
+# small; sweeps stop when it is below eps times the matrix (tests/test_eigh.py checks
+# residuals, orthogonality and eigenvalues against NumPy at a few eps).
+_JACOBI_MAX_SWEEPS = 30
+
+
+def _jacobi_eigh(matrix: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float[Array, "n n"]]:
+    """The eigendecomposition of a small symmetric matrix by cyclic Jacobi rotations
+    (Golub & Van Loan, *Matrix Computations*, Algorithm 8.5.3), eigenvalues
+    ascending, after scaling by the largest entry (no overflow or underflow)."""
+    n = matrix.shape[-1]
+    scale = jnp.max(jnp.abs(matrix), initial=0.0)
+    safe_scale = jnp.where(scale > 0, scale, 1)
+    a = 0.5 * (matrix + matrix.T) / safe_scale
+    pairs = [(p, q) for p in range(n - 1) for q in range(p + 1, n)]
+
+    first = jnp.array([p for p, _ in pairs])
+    second = jnp.array([q for _, q in pairs])
+
+    def rotate(k, carry):
+        a, v = carry
+        p, q = first[k], second[k]
+        apq, app, aqq = a[p, q], a[p, p], a[q, q]
+        off = apq != 0
+        tau = (aqq - app) / jnp.where(off, 2 * apq, 1)
+        t = jnp.where(tau >= 0, 1, -1) / (jnp.abs(tau) + jnp.sqrt(1 + tau**2))
+        t = jnp.where(off & jnp.isfinite(t), t, 0)
+        c = 1 / jnp.sqrt(1 + t**2)
+        s = t * c
+        # A ← Jᵀ A J, V ← V J with J the rotation in the (p, q) plane.
+        column_p, column_q = a[:, p], a[:, q]
+        a = a.at[:, p].set(c * column_p - s * column_q).at[:, q].set(s * column_p + c * column_q)
+        row_p, row_q = a[p, :], a[q, :]
+        a = a.at[p, :].set(c * row_p - s * row_q).at[q, :].set(s * row_p + c * row_q)
+        vector_p, vector_q = v[:, p], v[:, q]
+        v = v.at[:, p].set(c * vector_p - s * vector_q).at[:, q].set(s * vector_p + c * vector_q)
+        return a, v
+
+    eps = jnp.finfo(a.dtype).eps
+    diagonal = jnp.eye(n, dtype=bool)
+
+    def unconverged(carry):
+        a, _, sweeps = carry
+        off = jnp.sum(jnp.where(diagonal, 0, a**2))
+        return (off > eps**2 * jnp.sum(a**2)) & (sweeps < _JACOBI_MAX_SWEEPS)
+
+    def sweep(carry):
+        a, v, sweeps = carry
+        # A loop over the pairs, not an unrolled sweep: unrolled, the solver's program
+        # compiled in twice the time for a few per cent less run time (SE(3), n = 6).
+        a, v = jax.lax.fori_loop(0, len(pairs), rotate, (a, v))
+        return a, v, sweeps + 1
+
+    a, v, _ = jax.lax.while_loop(unconverged, sweep, (a, jnp.eye(n, dtype=a.dtype), jnp.array(0)))
+    eigenvalues = jnp.diagonal(a)
+    order = jnp.argsort(eigenvalues)
+    return eigenvalues[order] * safe_scale, v[:, order]
+
+
 def symmetric_eigh(a: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float[Array, "n n"]]:
     """Eigenvalues (ascending) and orthonormal eigenvectors (columns) of a symmetric
-    matrix: in closed form for 3×3, by `jnp.linalg.eigh` otherwise."""
+    matrix: in closed form for 3×3, by Jacobi rotations up to `JACOBI_MAX_SIZE`, by
+    `jnp.linalg.eigh` otherwise."""
     if a.shape == (3, 3):
         return _eigh_3x3(a)
+    if 1 < a.shape[-1] <= JACOBI_MAX_SIZE:
+        return _jacobi_eigh(a)
     return jnp.linalg.eigh(a)

@@ -16,6 +16,7 @@ from equinox import AbstractVar
 from jaxtyping import PyTree, Scalar
 
 from ._chart import residual_jacobian_aux
+from ._eigh import JACOBI_MAX_SIZE, symmetric_eigh
 from ._solver import AbstractChartSolver
 from ._trust_region import newton_step
 from .losses import AbstractLoss, block_size
@@ -27,6 +28,16 @@ _MAX_DIAGONAL = 1e32
 # A rejected step divides Δ by this. Ceres divides by 2, 4, 8, … over consecutive
 # rejections (its decrease_factor doubles); a fixed factor keeps no count in the state.
 _REJECTED_DIVISOR = 4
+
+
+def _solve_symmetric(matrix, rhs):
+    """matrix⁻¹ rhs for the damped, symmetric positive definite LM matrix. Small ones
+    through their eigendecomposition by `symmetric_eigh` (no LAPACK call: jaxlib's
+    batched LU can hang under `vmap`, see `_eigh.JACOBI_MAX_SIZE`), larger by LU."""
+    if matrix.shape[-1] > JACOBI_MAX_SIZE:
+        return jnp.linalg.solve(matrix, rhs)
+    eigenvalues, eigenvectors = symmetric_eigh(matrix)
+    return eigenvectors @ ((eigenvectors.T @ rhs) / eigenvalues)
 
 
 def _gauss_newton_model(fn, y, args, loss: AbstractLoss | None = None):
@@ -169,7 +180,7 @@ class LevenbergMarquardt(AbstractChartLeastSquaresSolver):
         # dividing JᵀJ by its largest entry, so that no step depends on the scale of f.
         diagonal = jnp.diag(hessian) / spectrum.scale
         damping = jnp.clip(diagonal, _MIN_DIAGONAL, _MAX_DIAGONAL) / radius
-        step = -jnp.linalg.solve(hessian / spectrum.scale + jnp.diag(damping), grad / spectrum.scale)
+        step = -_solve_symmetric(hessian / spectrum.scale + jnp.diag(damping), grad / spectrum.scale)
         # Damped, so never quite the model's minimiser; but shorter than it and along a
         # direction of descent, so a step that shrank the gradient and lowered f by the
         # trapezoid rule is as good as a Newton step (see `AbstractChartSolver`).

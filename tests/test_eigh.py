@@ -1,11 +1,15 @@
-"""The closed-form 3×3 eigendecomposition against numpy's LAPACK."""
+"""The solvers' eigendecompositions (closed-form 3×3, Jacobi up to 8×8) and the LM
+solve built on them, against numpy's LAPACK."""
 
+import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
 
-from manifold_jax._eigh import symmetric_eigh
+from manifold_jax._eigh import JACOBI_MAX_SIZE, symmetric_eigh
+from manifold_jax._least_squares import _solve_symmetric
 
 
 def _cases():
@@ -44,3 +48,58 @@ def test_closed_form_matches_lapack(dtype, tolerance):
     np.testing.assert_allclose(
         np.einsum("nji,njk->nik", vectors, vectors), np.broadcast_to(np.eye(3), a.shape), atol=tolerance
     )
+
+
+# -- Jacobi rotations, 2 ≤ n ≤ JACOBI_MAX_SIZE (no LAPACK call under vmap) ---------------
+
+
+def _hard_symmetric(rng, n: int, kind: int) -> np.ndarray:
+    q = np.linalg.qr(rng.normal(size=(n, n)))[0]
+    if kind == 0:  # generic
+        a = rng.normal(size=(n, n))
+        return a + a.T
+    if kind == 1:  # repeated eigenvalues, zeros among them
+        return (q * rng.choice([0.0, 1.0, 1.0, -2.0], n)) @ q.T
+    if kind == 2:  # 1e12-conditioned, both signs, at an extreme scale
+        values = np.geomspace(1e-12, 1, n) * rng.choice([-1.0, 1.0], n)
+        return (q * values) @ q.T * 10.0 ** rng.integers(-250, 250)
+    if kind == 3:  # a near-multiple of I
+        e = rng.normal(size=(n, n))
+        return rng.uniform(-3, 3) * np.eye(n) + 1e-9 * (e + e.T)
+    return np.diag(rng.normal(size=n)) if kind == 4 else np.zeros((n, n))
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(n=st.integers(2, JACOBI_MAX_SIZE).filter(lambda n: n != 3), kind=st.integers(0, 5), seed=st.integers(0, 2**16))
+def test_jacobi_matches_lapack(n, kind, seed):
+    a = np.stack([_hard_symmetric(np.random.default_rng([seed, k]), n, kind) for k in range(8)])
+    values, vectors = _batched_eigh(jnp.asarray(a))
+    values, vectors = np.asarray(values), np.asarray(vectors)
+    scale = np.abs(a).max(axis=(1, 2))[:, None] + 1e-300
+    tolerance = 100 * np.finfo(np.float64).eps
+    np.testing.assert_allclose(values / scale, np.linalg.eigvalsh(a) / scale, atol=tolerance)
+    assert np.all(np.diff(values, axis=-1) >= 0), "ascending"
+    residual = np.einsum("nij,njk->nik", a, vectors) - vectors * values[:, None, :]
+    np.testing.assert_allclose(residual / scale[:, :, None], 0, atol=tolerance)
+    np.testing.assert_allclose(
+        np.einsum("nji,njk->nik", vectors, vectors), np.broadcast_to(np.eye(n), a.shape), atol=tolerance
+    )
+
+
+_batched_eigh = jax.jit(jax.vmap(symmetric_eigh))
+
+
+def test_jacobi_in_float32_and_the_lm_solve():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(64, 6, 6))
+    a = a + np.swapaxes(a, 1, 2)
+    values, vectors = _batched_eigh(jnp.asarray(a, jnp.float32))
+    assert values.dtype == jnp.float32
+    scale = np.abs(a).max(axis=(1, 2))[:, None]
+    np.testing.assert_allclose(np.asarray(values) / scale, np.linalg.eigvalsh(a) / scale, atol=2e-6)
+    # The LM step's solve of a damped SPD system, against numpy's.
+    j = rng.normal(size=(64, 20, 6))
+    spd = np.einsum("nki,nkj->nij", j, j) + np.eye(6) * 1e-3
+    b = rng.normal(size=(64, 6))
+    x = jax.jit(jax.vmap(_solve_symmetric))(jnp.asarray(spd), jnp.asarray(b))
+    np.testing.assert_allclose(x, np.linalg.solve(spd, b[..., None])[..., 0], rtol=1e-10, atol=1e-12)
