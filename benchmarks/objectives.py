@@ -49,15 +49,7 @@ Writes benchmarks/results/objectives[_quick].{json,png} (the JSON after every fa
 
 import inspect
 import json
-import os
 import time
-
-# Before JAX is imported: XLA CPU's multi-threaded Eigen thread pool wedges on this suite
-# (every thread parked, the main one in block_until_ready, 0 % CPU), reproducibly at the
-# vmapped `mj.least_squares` on SE(3) point-to-point (N = 1024) after `mj.batch_minimise`
-# ran in the process, and not with the pool single-threaded (benchmarks/NOTES.md,
-# "Benchmark suite"). An application may set XLA's flags; the library never does.
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
