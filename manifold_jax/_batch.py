@@ -70,7 +70,9 @@ _AXIS = "batch"
 #   pool, and jaxlib 0.10's batched LAPACK kernels (the Hessians' eigendecompositions)
 #   split a large batch over that pool and wait inside it, so every pool thread can
 #   end up waiting: 4 simulated devices hung at 1500 problems per device, and not in
-#   chunks of 1024 (10⁴ and 4·10⁴ problems).
+#   chunks of 1024 (10⁴ and 4·10⁴ problems). (The same wait hung one device too, in
+#   LM's batched LU; the small dense models now avoid LAPACK, `_eigh.JACOBI_MAX_SIZE`,
+#   but larger ones and users' own batched `jnp.linalg` calls do not.)
 # On accelerators a shard is one batch: they want all the parallel work at once.
 CPU_CHUNK = 1024
 

@@ -16,7 +16,7 @@ from equinox import AbstractVar
 from jaxtyping import PyTree, Scalar
 
 from ._chart import residual_jacobian_aux
-from ._eigh import JACOBI_MAX_SIZE, symmetric_eigh
+from ._eigh import JACOBI_MAX_SIZE
 from ._solver import AbstractChartSolver
 from ._trust_region import newton_step
 from .losses import AbstractLoss, block_size
@@ -31,13 +31,29 @@ _REJECTED_DIVISOR = 4
 
 
 def _solve_symmetric(matrix, rhs):
-    """matrix⁻¹ rhs for the damped, symmetric positive definite LM matrix. Small ones
-    through their eigendecomposition by `symmetric_eigh` (no LAPACK call: jaxlib's
-    batched LU can hang under `vmap`, see `_eigh.JACOBI_MAX_SIZE`), larger by LU."""
-    if matrix.shape[-1] > JACOBI_MAX_SIZE:
+    """matrix⁻¹ rhs for LM's damped matrix JᵀJ + D, symmetric positive definite (D > 0).
+
+    Up to `_eigh.JACOBI_MAX_SIZE` by a Cholesky factorisation written out entry by
+    entry (static indices: no LAPACK call, whose batched LU hung under `vmap`, see
+    `_eigh.JACOBI_MAX_SIZE`; and no iteration), larger by `jnp.linalg.solve`. A
+    singular matrix gives a non-finite step, as LU does, which the solver rejects."""
+    n = matrix.shape[-1]
+    if n > JACOBI_MAX_SIZE:
         return jnp.linalg.solve(matrix, rhs)
-    eigenvalues, eigenvectors = symmetric_eigh(matrix)
-    return eigenvectors @ ((eigenvectors.T @ rhs) / eigenvalues)
+    lower = [[None] * n for _ in range(n)]
+    for j in range(n):
+        pivot = matrix[j, j] - sum(lower[j][k] ** 2 for k in range(j))
+        lower[j][j] = jnp.sqrt(pivot)
+        for i in range(j + 1, n):
+            lower[i][j] = (matrix[i, j] - sum(lower[i][k] * lower[j][k] for k in range(j))) / lower[j][j]
+    # L z = rhs, then Lᵀ x = z.
+    z = [None] * n
+    for i in range(n):
+        z[i] = (rhs[i] - sum(lower[i][k] * z[k] for k in range(i))) / lower[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (z[i] - sum(lower[k][i] * x[k] for k in range(i + 1, n))) / lower[i][i]
+    return jnp.stack(x)
 
 
 def _gauss_newton_model(fn, y, args, loss: AbstractLoss | None = None):
