@@ -214,10 +214,11 @@ def _local_pairs(rng, k: int, m: int) -> tuple[np.ndarray, np.ndarray]:
     joins any two. Raises if the graph is not connected (it is, for the seeds used)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
+    from scipy.spatial import KDTree
 
     centres = rng.uniform(size=(k, 2))
-    distance, neighbour = cKDTree(centres).query(centres, k=2 * m // k + 2)
+    found = KDTree(centres).query(centres, k=2 * m // k + 2)
+    distance, neighbour = np.asarray(found[0]), np.asarray(found[1])  # (k, neighbours), self first
     a = np.repeat(np.arange(k), neighbour.shape[1] - 1)
     b, d = neighbour[:, 1:].ravel(), distance[:, 1:].ravel()
     pairs, first = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], -1), axis=0, return_index=True)
