@@ -141,7 +141,6 @@ def _jacobi_eigh(matrix: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float
     safe_scale = jnp.where(scale > 0, scale, 1)
     a = 0.5 * (matrix + matrix.T) / safe_scale
     pairs = [(p, q) for p in range(n - 1) for q in range(p + 1, n)]
-
     first = jnp.array([p for p, _ in pairs])
     second = jnp.array([q for _, q in pairs])
 

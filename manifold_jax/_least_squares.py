@@ -38,6 +38,8 @@ def _solve_symmetric(matrix, rhs):
     `_eigh.JACOBI_MAX_SIZE`; and no iteration), larger by `jnp.linalg.solve`. A
     singular matrix gives a non-finite step, as LU does, which the solver rejects."""
     n = matrix.shape[-1]
+    if n == 0:
+        return rhs
     if n > JACOBI_MAX_SIZE:
         return jnp.linalg.solve(matrix, rhs)
     lower = [[None] * n for _ in range(n)]

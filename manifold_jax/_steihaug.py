@@ -39,8 +39,8 @@ b·rounds products per step. When the caller knows a colouring of the blocks (no
 blocks of a colour coupled), the same function with one-hot weights gives the blocks
 exactly in b·(number of colours) products: `options={"block_colouring": ...}` passes
 one to the solver (`probe_weights`; `mj.objectives.block_colouring` colours a graph).
-On pose graphs the exact blocks make CG converge in far fewer iterations than the
-estimates do (benchmarks/NOTES.md, "Coupled problems").
+On the benchmark's pose graphs the exact blocks cut the solve several-fold, with fewer
+Newton steps (benchmarks/NOTES.md, "Coupled problems").
 """
 
 from collections.abc import Callable
