@@ -128,7 +128,7 @@ def _eigh_3x3(matrix: Float[Array, "3 3"]) -> tuple[Float[Array, " 3"], Float[Ar
 JACOBI_MAX_SIZE = 8
 # The most cyclic sweeps. Jacobi converges quadratically once the off-diagonal is
 # small; sweeps stop when it is below eps times the matrix (tests/test_eigh.py checks
-# residuals, orthogonality and eigenvalues against NumPy at a few eps).
+# residuals, orthogonality and eigenvalues against NumPy within 100 eps).
 _JACOBI_MAX_SWEEPS = 30
 
 
@@ -174,7 +174,7 @@ def _jacobi_eigh(matrix: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float
     def sweep(carry):
         a, v, sweeps = carry
         # A loop over the pairs, not an unrolled sweep: unrolled, the solver's program
-        # compiled in twice the time for a few per cent less run time (SE(3), n = 6).
+        # compiled in twice the time for about 10 % less run time (SE(3), n = 6).
         a, v = jax.lax.fori_loop(0, len(pairs), rotate, (a, v))
         return a, v, sweeps + 1
 
@@ -186,10 +186,12 @@ def _jacobi_eigh(matrix: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float
 
 def symmetric_eigh(a: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float[Array, "n n"]]:
     """Eigenvalues (ascending) and orthonormal eigenvectors (columns) of a symmetric
-    matrix: in closed form for 3×3, by Jacobi rotations up to `JACOBI_MAX_SIZE`, by
-    `jnp.linalg.eigh` otherwise."""
+    matrix: directly for 1×1, in closed form for 3×3, by Jacobi rotations up to
+    `JACOBI_MAX_SIZE`, by `jnp.linalg.eigh` otherwise."""
     if a.shape == (3, 3):
         return _eigh_3x3(a)
+    if a.shape == (1, 1):
+        return a[0], jnp.ones_like(a)
     if 1 < a.shape[-1] <= JACOBI_MAX_SIZE:
         return _jacobi_eigh(a)
     return jnp.linalg.eigh(a)

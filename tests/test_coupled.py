@@ -329,7 +329,7 @@ def test_block_colouring_is_a_proper_colouring(k, extra, seed):
 
 def test_block_colouring_gives_the_exact_blocks_and_the_same_solve():
     """With the colouring the operator path's diagonal blocks are those of the dense
-    chart Hessian; the solve ends at the same minimum, successful, in no more CG work."""
+    chart Hessian; the solve ends at the same minimum, successful."""
     from manifold_jax._steihaug import block_diagonal, block_index, chart_hvp, probe_weights
 
     truth, graph, poses, _, _ = pose_problem(3, k=12, extra=14, noise=0.05)

@@ -50,7 +50,7 @@ def test_closed_form_matches_lapack(dtype, tolerance):
     )
 
 
-# -- Jacobi rotations, 2 ≤ n ≤ JACOBI_MAX_SIZE (no LAPACK call under vmap) ---------------
+# -- Jacobi rotations, 1 ≤ n ≤ JACOBI_MAX_SIZE (no LAPACK call under vmap) ---------------
 
 
 def _hard_symmetric(rng, n: int, kind: int) -> np.ndarray:
@@ -70,7 +70,7 @@ def _hard_symmetric(rng, n: int, kind: int) -> np.ndarray:
 
 
 @settings(max_examples=60, deadline=None, derandomize=True)
-@given(n=st.integers(2, JACOBI_MAX_SIZE).filter(lambda n: n != 3), kind=st.integers(0, 5), seed=st.integers(0, 2**16))
+@given(n=st.integers(1, JACOBI_MAX_SIZE).filter(lambda n: n != 3), kind=st.integers(0, 5), seed=st.integers(0, 2**16))
 def test_jacobi_matches_lapack(n, kind, seed):
     a = np.stack([_hard_symmetric(np.random.default_rng([seed, k]), n, kind) for k in range(8)])
     values, vectors = _batched_eigh(jnp.asarray(a))
