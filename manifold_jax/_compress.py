@@ -24,6 +24,16 @@ x-dependent value (a square root, a division *by* x, a comparison, a loop) means
 back to the objective as written. The decision depends on shapes and primitives
 only, never on data values, so it is the same under `jit` and `vmap`.
 
+**Where the data's axes go.** Carried as a polynomial, R(x) vᵢ for n points has
+coefficient arrays of mᵏ·n·3 numbers, and the sum of squares is a contraction of two of
+them: thousands of operations per point. The interpreter instead keeps such values
+*separable* (`_Sep`): a sum of terms Cᵣ ⊙ Dᵣ, a polynomial without the data's axes times a
+data array without coefficients (R(x) vᵢ = Σⱼ R(x)[:, j] vᵢⱼ). Products with data and sums
+over the points then act on the D's alone, and a sum of squares becomes the C's
+contracted with the moments Σᵢ Dᵣ Dₛ (`_reduce_square`): tens of operations per point,
+the moments the closed form needs too. What its rules do not cover is expanded
+(`_materialise`) and handled as above; the result is the same polynomial.
+
 **Why this is exact, derivatives included.** The chart derivatives are taken through
 `retract_second_order`, q0 ⊗ (1 − θ²/8, ω/2), which is *not* a unit quaternion, and
 the trust-region test evaluates f at normalised retractions. Both see the same
@@ -115,6 +125,7 @@ class _Counter:
     def __init__(self):
         self.forward = 0
         self.poly = 0
+        self.data = _Data(self)
 
 
 # Primitives linear jointly in the operands at the given positions (the others must not
@@ -290,6 +301,8 @@ def _multiply(a: _Poly, b: _Poly, aval, m: int, counter: _Counter) -> _Poly:
 def _expand(value, m: int, counter: _Counter):
     if isinstance(value, _Product):
         return _multiply(value.a, value.b, value.aval, m, counter)
+    if isinstance(value, _SepSquare):
+        return _sep_multiply(value.a, value.a, value.aval, m, counter.data)
     return value
 
 
@@ -344,6 +357,557 @@ def _scale_product(eqn, values, m: int, counter: _Counter):
     return _Product(scaled_a, p.b, eqn.outvars[0].aval)
 
 
+# -- separable values: the data's axes kept out of the coefficients ----------------------
+#
+# A value such as R(x) v for n points v has, as a `_Poly`, coefficient arrays of shape
+# (mᵏ, n, 3): the point's monomials times every data entry, mᵏ·n numbers per degree,
+# and the sum of squares over the points is a contraction of two such arrays. But
+# R(x) vᵢ = Σⱼ R(x)[:, j] vᵢⱼ: three terms, each a polynomial with no data axis times a
+# data array with no coefficient axis. `_Sep` holds a value as such a sum,
+#
+#     value = Σᵣ Cᵣ ⊙ Dᵣ,
+#
+# each Cᵣ a polynomial ({k: (mᵏ, *Aᵣ)}) and each Dᵣ a data array, both broadcastable to
+# the value's shape (every axis of Aᵣ and of Dᵣ either the value's or 1). Operations on
+# the data axes then act on the D's alone (a product with data, a sum over the points:
+# n numbers each, no factor mᵏ), and those on the small axes on the C's alone (mᵏ
+# numbers, no factor n). Wahba's Σᵢ|uᵢ − R vᵢ|² is then the polynomials of R's entries
+# times the moments Σᵢ uᵢⱼ vᵢₖ and Σᵢ vᵢⱼ vᵢₖ: the one-off cost is the moments, as for the
+# SVD. Terms with the same D (the same array, `_Data` keeps one per derivation) are
+# merged, so the number of terms stays that of the distinct data factors. Whatever the
+# rules below do not cover is expanded into a `_Poly` (`_materialise`), as before.
+
+# A product of two separable values is formed term by term when every C has at most
+# this many entries per coefficient; larger ones are expanded and multiplied as `_Poly`s.
+_MAX_SEPARABLE_C = 64
+# A sum over an axis on which both C and D vary is unrolled into one term per index
+# when the axis is at most this long (a component axis), and contracted otherwise.
+_MAX_UNROLL = 8
+
+
+class _Sep:
+    """An x-dependent value as Σᵣ Cᵣ ⊙ Dᵣ (see above): `terms`, a list of (C, D), C a
+    dict {k: (mᵏ, *A)}, D a data array or None (ones); `shape`, the value's."""
+
+    __slots__ = ("terms", "shape", "dtype")
+
+    def __init__(self, terms: list, shape: tuple, dtype):
+        self.terms = terms
+        self.shape = tuple(shape)
+        self.dtype = dtype
+
+
+class _Data:
+    """The data factors of one interpretation, each made once per derivation (the same
+    operation on the same arrays returns the same array), so that terms with equal D are
+    recognised by identity. Holds every array it has seen, so that no id is reused."""
+
+    def __init__(self, counter: "_Counter"):
+        self.memo: dict = {}
+        self.root: dict = {}  # id(array) → the array it is a reshape of (unit axes only)
+        self.keep: list = []
+        self.counter = counter
+
+    def op(self, key: tuple, inputs: tuple, make: Callable):
+        hit = self.memo.get(key)
+        if hit is None:
+            hit = make()
+            self.memo[key] = hit
+            self.keep.append((hit, inputs))
+            self.counter.poly += math.prod(jnp.shape(hit))
+        return hit
+
+    def reshape(self, d, shape: tuple):
+        """`d` with unit axes added or removed (the others in order): one array per
+        (root, shape), whatever the path to it."""
+        root = self.root.get(id(d), d)
+        if jnp.shape(root) == shape:
+            return root
+
+        def make():
+            new = jnp.reshape(root, shape)
+            self.root[id(new)] = root
+            return new
+
+        return self.op(("reshape", id(root), shape), (root,), make)
+
+    def mul(self, a, b):
+        if a is None:
+            return b
+        if b is None:
+            return a
+        key = ("mul", *sorted((id(a), id(b))))
+        return self.op(key, (a, b), lambda: a * b)
+
+
+def _c_shape(c: dict) -> tuple:
+    return tuple(next(iter(c.values())).shape[1:])
+
+
+def _d_shape(d, ndim: int) -> tuple:
+    return (1,) * ndim if d is None else tuple(jnp.shape(d))
+
+
+def _as_sep(value, out_aval) -> _Sep:
+    """A `_Poly` as one term with no data factor; data (of the output's shape, or a
+    scalar) as one term of degree 0."""
+    if isinstance(value, _Sep):
+        return value
+    if isinstance(value, _Poly):
+        return _Sep([(dict(value.terms), None)], value.shape, value.dtype)
+    ndim = len(out_aval.shape)
+    value = jnp.asarray(value)
+    if value.size == 1:
+        return _Sep([({0: jnp.reshape(value, (1,) + (1,) * ndim)}, None)], out_aval.shape, out_aval.dtype)
+    return _Sep([({0: jnp.ones((1,) + (1,) * ndim, value.dtype)}, value)], out_aval.shape, out_aval.dtype)
+
+
+def _merge(terms: list, shape: tuple, dtype) -> _Sep:
+    """Terms with the same D summed into one."""
+    merged: dict = {}
+    for c, d in terms:
+        key = None if d is None else id(d)
+        if key in merged:
+            old, _ = merged[key]
+            for k, t in c.items():
+                old[k] = old[k] + t if k in old else t
+        else:
+            merged[key] = (dict(c), d)
+    return _Sep(list(merged.values()), shape, dtype)
+
+
+def _materialise(value: _Sep, m: int, counter: "_Counter") -> _Poly:
+    terms: dict = {}
+    for c, d in value.terms:
+        for k, t in c.items():
+            full = jnp.broadcast_to(t if d is None else t * d[None], (m**k, *value.shape))
+            terms[k] = terms[k] + full if k in terms else full
+            counter.poly += full.size
+    return _Poly(terms, value.shape, value.dtype)
+
+
+def _map_axes(array_shape: tuple, old: tuple, new: tuple) -> tuple:
+    """The shape of an array broadcastable to `old` after a unit reshape `old` → `new`
+    (axes of length 1 added or removed, the others kept in order)."""
+    kept = [size for size, full in zip(array_shape, old) if full != 1]
+    out, it_kept = [], iter(kept)
+    for full in new:
+        out.append(next(it_kept) if full != 1 else 1)
+    return tuple(out)
+
+
+def _unit_reshape(value: _Sep, new_shape: tuple, data: _Data) -> _Sep | None:
+    old = value.shape
+    if [s for s in old if s != 1] != [s for s in new_shape if s != 1]:
+        return None
+    terms = []
+    for c, d in value.terms:
+        a = _map_axes(_c_shape(c), old, new_shape)
+        c = {k: t.reshape(t.shape[0], *a) for k, t in c.items()}
+        d = None if d is None else data.reshape(d, _map_axes(jnp.shape(d), old, new_shape))
+        terms.append((c, d))
+    return _Sep(terms, new_shape, value.dtype)
+
+
+def _sep_broadcast(value: _Sep, eqn, data: _Data) -> _Sep:
+    shape, dims = tuple(eqn.params["shape"]), tuple(eqn.params["broadcast_dimensions"])
+
+    def place(array_shape):
+        out = [1] * len(shape)
+        for i, j in enumerate(dims):
+            out[j] = array_shape[i]
+        return tuple(out)
+
+    terms = []
+    for c, d in value.terms:
+        a = place(_c_shape(c))
+        c = {k: t.reshape(t.shape[0], *a) for k, t in c.items()}
+        d = None if d is None else data.reshape(d, place(jnp.shape(d)))
+        terms.append((c, d))
+    return _Sep(terms, shape, value.dtype)
+
+
+def _sep_transpose(value: _Sep, eqn, data: _Data) -> _Sep:
+    perm = tuple(eqn.params["permutation"])
+    shape = tuple(value.shape[p] for p in perm)
+    terms = []
+    for c, d in value.terms:
+        c = {k: jnp.transpose(t, (0, *(p + 1 for p in perm))) for k, t in c.items()}
+        if d is not None:
+            d_shape = jnp.shape(d)
+            moved = [p for p in perm if d_shape[p] != 1]
+            if moved == sorted(moved):  # only unit axes move: a reshape
+                d = data.reshape(d, tuple(d_shape[p] for p in perm))
+            else:
+                d = data.op(("transpose", id(d), perm), (d,), lambda d=d: jnp.transpose(d, perm))
+        terms.append((c, d))
+    return _Sep(terms, shape, value.dtype)
+
+
+def _sep_slice(value: _Sep, eqn, data: _Data) -> _Sep:
+    starts, limits = eqn.params["start_indices"], eqn.params["limit_indices"]
+    strides = eqn.params["strides"] or (1,) * len(starts)
+    shape = tuple(eqn.outvars[0].aval.shape)
+
+    def spec(array_shape):
+        return tuple(
+            (0, 1, 1) if size == 1 else (start, limit, stride)
+            for size, start, limit, stride in zip(array_shape, starts, limits, strides)
+        )
+
+    terms = []
+    for c, d in value.terms:
+        s = spec(_c_shape(c))
+        c = {
+            k: jax.lax.slice(t, (0, *(x[0] for x in s)), (t.shape[0], *(x[1] for x in s)), (1, *(x[2] for x in s)))
+            for k, t in c.items()
+        }
+        if d is not None:
+            sd = spec(jnp.shape(d))
+            if any(x != (0, size, 1) for x, size in zip(sd, jnp.shape(d))):
+                d = data.op(
+                    ("slice", id(d), sd), (d,),
+                    lambda d=d, sd=sd: jax.lax.slice(d, [x[0] for x in sd], [x[1] for x in sd], [x[2] for x in sd]),
+                )  # fmt: skip
+        terms.append((c, d))
+    return _Sep(terms, shape, value.dtype)
+
+
+def _sep_concatenate(values: list, eqn, data: _Data) -> _Sep:
+    axis = eqn.params["dimension"]
+    shape = tuple(eqn.outvars[0].aval.shape)
+    total = shape[axis]
+    terms, offset = [], 0
+    for value, var in zip(values, eqn.invars):
+        sep = _as_sep(value, var.aval)
+        length = var.aval.shape[axis]
+        after = total - offset - length
+        for c, d in sep.terms:
+            d_varies = d is not None and jnp.shape(d)[axis] != 1
+            new_c = {}
+            for k, t in c.items():
+                # Outside its block the term must vanish: by the zeros padded into D
+                # where D varies along the axis, else by zeros padded into C.
+                if not d_varies:
+                    t = jnp.broadcast_to(t, (*t.shape[: axis + 1], length, *t.shape[axis + 2 :]))
+                if (t.shape[axis + 1] != 1 or not d_varies) and length != total:
+                    widths = [(0, 0)] * t.ndim
+                    widths[axis + 1] = (offset, after)
+                    t = jnp.pad(t, widths)
+                new_c[k] = t
+            if d is not None and d_varies:
+                widths = [(0, 0)] * jnp.ndim(d)
+                widths[axis] = (offset, after)
+                d = data.op(("pad", id(d), axis, offset, after), (d,), lambda d=d, w=widths: jnp.pad(d, w))
+            terms.append((new_c, d))
+        offset += length
+    return _merge(terms, shape, eqn.outvars[0].aval.dtype)
+
+
+def _sep_scale(value: _Sep, factor, data: _Data, divide: bool = False) -> _Sep:
+    """value · factor (or / factor), factor data."""
+    factor = jnp.asarray(factor)
+    if factor.size == 1:
+        factor = jnp.reshape(factor, ())
+        scale = (lambda t: t / factor) if divide else (lambda t: t * factor)
+        return _Sep([({k: scale(t) for k, t in c.items()}, d) for c, d in value.terms], value.shape, value.dtype)
+    terms = []
+    for c, d in value.terms:
+        if divide:
+            if d is None:
+                d = data.op(("reciprocal", id(factor)), (factor,), lambda: 1 / factor)
+            else:
+                d = data.op(("div", id(d), id(factor)), (d, factor), lambda d=d: d / factor)
+        else:
+            d = data.mul(d, factor)
+        terms.append((c, d))
+    return _merge(terms, value.shape, value.dtype)
+
+
+def _sep_add(values: list, signs: tuple, eqn) -> _Sep:
+    terms = []
+    aval = eqn.outvars[0].aval
+    for value, sign in zip(values, signs):
+        sep = _as_sep(value, aval)
+        for c, d in sep.terms:
+            terms.append(({k: -t for k, t in c.items()} if sign < 0 else c, d))
+    return _merge(terms, aval.shape, aval.dtype)
+
+
+def _small(value: _Sep) -> bool:
+    return all(math.prod(_c_shape(c)) <= _MAX_SEPARABLE_C for c, _ in value.terms)
+
+
+def _sep_multiply(a: _Sep, b: _Sep, aval, m: int, data: _Data) -> _Sep:
+    """a ⊙ b term by term: the C's multiplied as polynomials (an outer product in the
+    coefficient axes), the D's as arrays."""
+    counter = data.counter
+    pairs = (
+        [(i, j) for i in range(len(a.terms)) for j in range(i, len(b.terms))]
+        if a is b
+        else [(i, j) for i in range(len(a.terms)) for j in range(len(b.terms))]
+    )
+    terms = []
+    for i, j in pairs:
+        (ca, da), (cb, db) = a.terms[i], b.terms[j]
+        twice = a is b and i != j
+
+        def pair(k, ta, tb):
+            shape = jnp.broadcast_shapes(ta.shape[1:], tb.shape[1:])
+            left = ta.reshape(ta.shape[0], 1, *ta.shape[1:])
+            right = tb.reshape(1, tb.shape[0], *tb.shape[1:])
+            product = (left * right).reshape(m**k, *shape)
+            counter.poly += product.size
+            return 2 * product if twice else product
+
+        c = _product_terms(_Poly(ca, (), None), _Poly(cb, (), None), pair)
+        terms.append((c, data.mul(da, db)))
+    return _merge(terms, aval.shape, aval.dtype)
+
+
+def _sep_reduce_sum(value: _Sep, eqn, data: _Data) -> _Sep:
+    axes = tuple(sorted(eqn.params["axes"]))
+    ndim = len(value.shape)
+    kept_axes = [i for i in range(ndim) if i not in axes]
+    out_shape = tuple(value.shape[i] for i in kept_axes)
+    terms = []
+    for c, d in value.terms:
+        a_shape, d_shape = _c_shape(c), _d_shape(d, ndim)
+        d_only = tuple(i for i in axes if d_shape[i] != 1 and a_shape[i] == 1)
+        c_only = tuple(i for i in axes if a_shape[i] != 1 and d_shape[i] == 1)
+        neither = [i for i in axes if a_shape[i] == 1 and d_shape[i] == 1]
+        shared = [i for i in axes if a_shape[i] != 1 and d_shape[i] != 1]
+        if d_only:
+            d = data.op(("sum", id(d), d_only), (d,), lambda d=d: jnp.sum(d, axis=d_only, keepdims=True))
+        factor = math.prod(value.shape[i] for i in neither)
+        c = {
+            k: (jnp.sum(t, axis=tuple(i + 1 for i in c_only), keepdims=True) if c_only else t)
+            * (factor if factor != 1 else 1)
+            for k, t in c.items()
+        }
+        if not shared:
+            terms.append((c, d))
+            continue
+        d_shape = jnp.shape(d)
+        a_shape = _c_shape(c)
+        d_kept_varies = any(d_shape[i] != 1 for i in kept_axes)
+        length = math.prod(value.shape[i] for i in shared)
+        if d_kept_varies and length <= _MAX_UNROLL:
+            # One term per index of the shared axes: C and D each taken at that index.
+            for index in it.product(*(range(value.shape[i]) for i in shared)):
+                at = dict(zip(shared, index))
+                take_c = (slice(None),) + tuple(
+                    slice(at[i], at[i] + 1) if i in at else slice(None) for i in range(ndim)
+                )
+                take_d = tuple(slice(at[i], at[i] + 1) if i in at else slice(None) for i in range(ndim))
+                terms.append(
+                    (
+                        {k: t[take_c] for k, t in c.items()},
+                        data.op(("take", id(d), tuple(sorted(at.items()))), (d,), lambda d=d, s=take_d: d[s]),
+                    )
+                )
+        else:
+            # Contract: the result varies wherever C or D does, and has no data factor.
+            letters = "abcdefghijklmnopqrstuvwx"[:ndim]
+            c_sub = "".join(letters[i] for i in range(ndim) if a_shape[i] != 1)
+            d_sub = "".join(letters[i] for i in range(ndim) if d_shape[i] != 1)
+            out_axes = [i for i in range(ndim) if i not in shared and (a_shape[i] != 1 or d_shape[i] != 1)]
+            out_sub = "".join(letters[i] for i in out_axes)
+            keep = tuple(value.shape[i] if i in out_axes else 1 for i in range(ndim))
+            new_c = {}
+            squeezed_d = jnp.reshape(d, tuple(s for s in d_shape if s != 1))
+            for k, t in c.items():
+                squeezed_t = t.reshape(t.shape[0], *(s for s in a_shape if s != 1))
+                out = jnp.einsum(f"Z{c_sub},{d_sub}->Z{out_sub}", squeezed_t, squeezed_d)
+                new_c[k] = out.reshape(t.shape[0], *keep)
+                data.counter.poly += (
+                    2
+                    * t.shape[0]
+                    * math.prod(value.shape[i] for i in range(ndim) if a_shape[i] != 1 or d_shape[i] != 1)
+                )
+            terms.append((new_c, None))
+    reduced = []
+    for c, d in terms:
+        c = {k: t.reshape(t.shape[0], *(t.shape[1 + i] for i in kept_axes)) for k, t in c.items()}
+        if d is not None:
+            d = data.reshape(d, tuple(jnp.shape(d)[i] for i in kept_axes))
+        reduced.append((c, d))
+    return _merge(reduced, out_shape, value.dtype)
+
+
+class _SepSquare:
+    """The square a ⊙ a of a separable value, not yet expanded: its sum over every
+    axis (a sum of squares) is then one Gram form, Σᵣₛ Cᵣ ⊗ Cₛ · Σ Dᵣ Dₛ
+    (`_reduce_square`), instead of a product per pair of terms."""
+
+    __slots__ = ("a", "aval")
+
+    def __init__(self, a: _Sep, aval):
+        self.a, self.aval = a, aval
+
+
+def _reduce_square(square: _SepSquare, m: int, data: _Data) -> _Poly:
+    """Σ over every axis of a ⊙ a: the moments Mᵣₛ = Σ Dᵣ Dₛ over the axes on which no
+    C varies (the data's), then, per pair of degrees, one contraction of the stacked
+    C's with them over the terms and the remaining (small) axes."""
+    a = square.a
+    shape = a.shape
+    common = jnp.broadcast_shapes(*(_c_shape(c) for c, _ in a.terms))
+    width = math.prod(common)
+    data_axes = tuple(i for i, size in enumerate(common) if size == 1)
+    rank = len(a.terms)
+
+    def moment(d):
+        d_shape = _d_shape(d, len(shape))
+        summed = tuple(i for i in data_axes if d_shape[i] != 1)
+        factor = math.prod(shape[i] for i in data_axes if d_shape[i] == 1)
+        if d is None:
+            reduced = jnp.ones((1,) * len(shape), a.dtype)
+        elif summed:
+            reduced = data.op(("sum", id(d), summed), (d,), lambda: jnp.sum(d, axis=summed, keepdims=True))
+        else:
+            reduced = d
+        return jnp.broadcast_to(reduced * factor if factor != 1 else reduced, common).reshape(width)
+
+    rows = []
+    for r in range(rank):
+        row = []
+        for s in range(rank):
+            if s < r:
+                row.append(rows[s][r])
+            else:
+                row.append(moment(data.mul(a.terms[r][1], a.terms[s][1])))
+        rows.append(row)
+    moments = jnp.stack([jnp.stack(row) for row in rows])  # (R, R, |A|)
+    degrees = sorted({k for c, _ in a.terms for k in c})
+    stacked = {
+        k: jnp.stack(
+            [
+                jnp.broadcast_to(c[k], (m**k, *common)).reshape(m**k, width)
+                if k in c
+                else jnp.zeros((m**k, width), a.dtype)
+                for c, _ in a.terms
+            ]
+        )
+        for k in degrees
+    }
+    terms: dict = {}
+    for ka in degrees:
+        for kb in degrees:
+            k = ka + kb
+            if k > _MAX_DEGREE:
+                raise NotPolynomial(f"degree {k} > {_MAX_DEGREE}")
+            weighted = jnp.einsum("rsa,sza->rza", moments, stacked[kb])
+            product = jnp.einsum("rya,rza->yz", stacked[ka], weighted).reshape(m**k)
+            data.counter.poly += 2 * rank * width * m**kb * (rank + m**ka)
+            terms[k] = terms[k] + product if k in terms else product
+    return _Poly(terms, (), a.dtype)
+
+
+def _sep_dot_general(eqn, values: list, data: _Data) -> _Sep | None:
+    """A product of data with a small polynomial (`v @ R.T`, `R @ v.T`), as one term
+    per index of the contracted axes: Σⱼ R[:, j] ⊗ v[:, j]. None when there are batch
+    axes, both operands depend on x, or the contraction is longer than `_MAX_UNROLL`."""
+    (contracting, batch), aval = eqn.params["dimension_numbers"], eqn.outvars[0].aval
+    if (
+        any(batch)
+        or sum(isinstance(v, _Poly) for v in values) != 1
+        or any(_x_dependent(v) and not isinstance(v, _Poly) for v in values)
+    ):
+        return None
+    position = 0 if isinstance(values[0], _Poly) else 1
+    poly, other = values[position], jnp.asarray(values[1 - position])
+    poly_axes, data_axes = contracting[position], contracting[1 - position]
+    sizes = [poly.shape[i] for i in poly_axes]
+    if math.prod(sizes) > _MAX_UNROLL:
+        return None
+    poly_free = [i for i in range(len(poly.shape)) if i not in poly_axes]
+    data_free = [i for i in range(other.ndim) if i not in data_axes]
+    n_poly, n_data = len(poly_free), len(data_free)
+    terms = []
+    for index in it.product(*(range(size) for size in sizes)):
+        at_poly = dict(zip(poly_axes, index))
+        at_data = dict(zip(data_axes, index))
+        take = tuple(at_poly.get(i, slice(None)) for i in range(len(poly.shape)))
+        c = {}
+        for k, t in poly.terms.items():
+            taken = t[(slice(None), *take)]
+            shape = (*taken.shape[1:], *(1,) * n_data) if position == 0 else ((1,) * n_data + taken.shape[1:])
+            c[k] = taken.reshape(taken.shape[0], *shape)
+        take_d = tuple(at_data.get(i, slice(None)) for i in range(other.ndim))
+        d = data.op(("index", id(other), tuple(sorted(at_data.items()))), (other,), lambda t=take_d: other[t])
+        d_shape = ((1,) * n_poly + jnp.shape(d)) if position == 0 else (jnp.shape(d) + (1,) * n_poly)
+        terms.append((c, data.reshape(d, d_shape)))
+    return _merge(terms, aval.shape, aval.dtype)
+
+
+def _x_dependent(value) -> bool:
+    return isinstance(value, (_Poly, _Sep, _Product, _SepSquare))
+
+
+def _separable(eqn, values: list, m: int, data: _Data) -> list | None:
+    """The equation on separable values, or None where the rules above do not apply
+    (the caller then expands them)."""
+    name = eqn.primitive.name
+    aval = eqn.outvars[0].aval
+    x = [_x_dependent(v) for v in values]
+    if name == "broadcast_in_dim" and len(values) == 1 and x[0]:
+        return [_sep_broadcast(_as_sep(values[0], aval), eqn, data)]
+    if (
+        name == "dot_general"
+        and any(x)
+        and not all(x)
+        and eqn.params.get("preferred_element_type") in (None, aval.dtype)
+    ):
+        data_operand = values[0] if not x[0] else values[1]
+        if math.prod(jnp.shape(data_operand)) > _MAX_SEPARABLE_C:  # data-sized: keep its axes out
+            out = _sep_dot_general(eqn, values, data)
+            return None if out is None else [out]
+    if not any(isinstance(v, _Sep) for v in values):
+        return None
+    first = values[0]
+    if (name == "squeeze" or (name == "reshape" and eqn.params.get("dimensions") is None)) and len(values) == 1:
+        out = _unit_reshape(first, tuple(aval.shape), data)
+        return None if out is None else [out]
+    if name == "transpose":
+        return [_sep_transpose(first, eqn, data)]
+    if name == "slice":
+        return [_sep_slice(first, eqn, data)]
+    if name == "concatenate":
+        return [_sep_concatenate(values, eqn, data)]
+    if name in ("add", "add_any"):
+        return [_sep_add(values, (1, 1), eqn)]
+    if name == "sub":
+        return [_sep_add(values, (1, -1), eqn)]
+    if name == "neg":
+        return [_Sep([({k: -t for k, t in c.items()}, d) for c, d in first.terms], first.shape, first.dtype)]
+    if name in ("copy", "copy_p"):
+        return [first]
+    if name == "mul":
+        if all(x):
+            a, b = (_as_sep(v, aval) for v in values)
+            return [_sep_multiply(a, b, aval, m, data)] if _small(a) and _small(b) else None
+        sep, factor = (values[0], values[1]) if x[0] else (values[1], values[0])
+        return [_sep_scale(sep, factor, data)]
+    if name == "div" and x[0] and not x[1]:
+        return [_sep_scale(first, values[1], data, divide=True)]
+    if name in ("integer_pow", "square"):
+        exponent = 2 if name == "square" else eqn.params["y"]
+        if exponent not in (2, 3, 4) or not _small(first):
+            return None
+        if exponent == 2:
+            return [_SepSquare(first, aval)]
+        out = _sep_multiply(first, first, aval, m, data)
+        for _ in range(exponent - 2):
+            out = _sep_multiply(out, first, aval, m, data) if _small(out) else None
+            if out is None:
+                return None
+        return [out]
+    if name == "reduce_sum":
+        return [_sep_reduce_sum(first, eqn, data)]
+    return None
+
+
 def _eval(jaxpr, consts, invals, m: int, counter: _Counter):
     env: dict = {}
 
@@ -359,20 +923,34 @@ def _eval(jaxpr, consts, invals, m: int, counter: _Counter):
         name = eqn.primitive.name
         if name not in _CALLS:
             counter.forward += sum(math.prod(v.aval.shape) for v in eqn.outvars)
+        if (
+            name == "reduce_sum"
+            and isinstance(values[0], _SepSquare)
+            and len(eqn.params["axes"]) == len(values[0].aval.shape)
+        ):
+            env[eqn.outvars[0]] = _reduce_square(values[0], m, counter.data)
+            continue
         if name == "reduce_sum" and isinstance(values[0], _Product):
             env[eqn.outvars[0]] = _reduce_product(eqn, values[0], m, counter)
             continue
         if (
             name == "mul"
             and any(isinstance(v, _Product) for v in values)
-            and not any(isinstance(v, _Poly) for v in values)
+            and not any(isinstance(v, _Poly | _Sep) for v in values)
         ):
             scaled = _scale_product(eqn, values, m, counter)
             if scaled is not None:
                 env[eqn.outvars[0]] = scaled
                 continue
         values = [_expand(v, m, counter) for v in values]
-        if not any(isinstance(v, _Poly) for v in values):
+        if name not in _CALLS:
+            separable = _separable(eqn, values, m, counter.data)
+            if separable is not None:
+                for var, value in zip(eqn.outvars, separable):
+                    env[var] = value
+                continue
+            values = [_materialise(v, m, counter) if isinstance(v, _Sep) else v for v in values]
+        if not any(isinstance(v, _Poly | _Sep) for v in values):
             outs = _bind(eqn, *values)
             outs = outs if eqn.primitive.multiple_results else [outs]
         elif name in _CALLS:
@@ -391,10 +969,10 @@ def _eval(jaxpr, consts, invals, m: int, counter: _Counter):
             elif name in _BILINEAR:
                 a, b = values  # mul and dot_general have two operands
                 outs = [_apply_bilinear(eqn, a, b, m, counter)]
-            elif name == "integer_pow" and eqn.params["y"] >= 0:
-                outs = [_power(eqn, values[0], eqn.params["y"], m, counter)]
-            elif name == "square":
-                outs = [_power(eqn, values[0], 2, m, counter)]
+            elif name in ("integer_pow", "square") and eqn.params.get("y", 2) >= 0:
+                (base,) = values
+                assert isinstance(base, _Poly)  # separable values were expanded above
+                outs = [_power(eqn, base, eqn.params.get("y", 2), m, counter)]
             else:
                 raise NotPolynomial(f"primitive {name} applied to an x-dependent value")
         for var, value in zip(eqn.outvars, outs):
@@ -442,6 +1020,8 @@ def polynomial_terms(fn: Callable, y0: PyTree, args: Any):
         (out,) = _eval(closed.jaxpr, closed.consts, [x_poly, *jax.tree.leaves(args)], m, counter)
     except NotPolynomial:
         return None
+    if isinstance(out, _Sep):
+        out = _materialise(out, m, counter)
     if not isinstance(out, _Poly):
         out = _Poly({0: jnp.asarray(out)[None]}, (), jnp.asarray(out).dtype)
     if out.shape != ():

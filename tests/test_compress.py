@@ -118,6 +118,89 @@ def test_polynomial_equals_objective_off_the_sphere(seed, scale):
         )  # fmt: skip
 
 
+# Ways users write the moved points R vᵢ (n × 3) and sums of squares of them: the
+# interpreter keeps the data's axis out of the coefficients through each of these
+# (broadcasts, cross products, slices, stacks, transposes, matrix products, weights,
+# division by data, partial sums), and must still give the objective's polynomial.
+MOVED = {
+    "apply": lambda r, v: r.apply(v),
+    "matrix": lambda r, v: v @ r.as_matrix().T,
+    "matrix, transposed": lambda r, v: (r.as_matrix() @ v.T).T,
+    "einsum": lambda r, v: jnp.einsum("ij,nj->ni", r.as_matrix(), v),
+    "columns": lambda r, v: jnp.stack([r.apply(v)[:, 2], r.apply(v)[:, 0], -r.apply(v)[:, 1]], axis=-1),
+    "pieces": lambda r, v: jnp.concatenate([r.apply(v)[:, :1], 2.0 * r.apply(v)[:, 1:]], axis=-1),
+}
+REDUCED = {
+    "squares": lambda e, u, w: jnp.sum(e**2),
+    "square": lambda e, u, w: jnp.sum(jnp.square(e)),
+    "weighted rows": lambda e, u, w: jnp.sum(w * jnp.sum(e**2, axis=-1)),
+    "divided": lambda e, u, w: jnp.sum(e**2 / (1.0 + w[:, None])),
+    "eq. 5": lambda e, u, w: jnp.sum(jnp.sum(u * e, axis=-1) ** 2),
+    "column sums": lambda e, u, w: jnp.sum(jnp.sum(e, axis=0) ** 2) + jnp.sum(e[:, 1] * w),
+    "product of sums": lambda e, u, w: jnp.sum(e[:, 0] * w) * jnp.sum(e[:, 1]) / 10.0,
+}
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    moved=st.sampled_from(sorted(MOVED)),
+    reduced=st.sampled_from(sorted(REDUCED)),
+    n=st.integers(1, 90),
+    residual=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_polynomial_of_objectives_as_written(moved, reduced, n, residual, seed):
+    """The polynomial equals the objective, value and gradient, at points off the
+    sphere, for objectives written in any of the ways above."""
+    rng = np.random.default_rng(seed)
+    u, v = (jnp.asarray(rng.normal(size=(n, 3))) for _ in range(2))
+    w = jnp.asarray(rng.uniform(0.5, 2.0, n))
+
+    def fn(r, data):
+        u, v, w = data
+        e = MOVED[moved](r, v)
+        return REDUCED[reduced](u - e if residual else e, u, w)
+
+    y0 = mj.SO3.random(jax.random.key(seed), dtype=jnp.float64)
+    expansion = _compress.polynomial_terms(fn, y0, (u, v, w))
+    assert expansion is not None
+    terms, x0, _ = expansion
+    coefficients = _compress.fold_terms(terms, 4)
+    for q in 1.5 * jax.random.normal(jax.random.key(seed + 1), (2, 4), dtype=jnp.float64):
+        expected = fn(mj.SO3(q), (u, v, w))
+        scale = 1 + abs(float(expected))
+        assert abs(float(_compress.evaluate(coefficients, x0, q)) - float(expected)) <= 1e-11 * scale
+        np.testing.assert_allclose(
+            jax.grad(lambda q: _compress.evaluate(coefficients, x0, q))(q),
+            jax.grad(lambda q: fn(mj.SO3(q), (u, v, w)))(q),
+            rtol=1e-9, atol=1e-10 * scale,
+        )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "fn, weights",
+    [
+        (direct, False),
+        (weighted, True),
+        (eq5, False),
+        (lambda r, d: jnp.sum((d[0] - d[1] @ r.as_matrix().T) ** 2), False),
+    ],
+    ids=["direct", "weighted", "eq. 5", "matrix"],
+)
+def test_one_off_work_grows_like_the_moments(fn, weights):
+    """The tensors' one-off work, counted by the interpreter, grows by a few dozen
+    operations per point (the products and sums of the data's moments), not by the
+    hundreds to thousands of a coefficient array per data entry (mᵏ·n per degree)."""
+
+    def work(n):
+        expansion = _compress.polynomial_terms(fn, mj.SO3.identity(dtype=jnp.float64), problem(n, weights=weights))
+        assert expansion is not None
+        return expansion[2].poly
+
+    per_point = (work(400) - work(200)) / 200
+    assert per_point <= 120, per_point
+
+
 # -- the compressed path against the plain one and the closed form ----------------------
 
 
