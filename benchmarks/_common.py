@@ -142,18 +142,34 @@ def best_time(fn: Callable, *args, repeats: int = 5, min_time: float = 0.05) -> 
     return best
 
 
-def best_times(calls: dict[str, tuple[Callable, tuple]], repeats: int = 5, min_time: float = 0.05) -> dict[str, float]:
+def best_times(
+    calls: dict[str, tuple[Callable, tuple]],
+    repeats: int = 5,
+    min_time: float = 0.05,
+    *,
+    warm: bool = False,
+    long_call: float = float("inf"),
+) -> dict[str, float]:
     """`best_time` of several calls, their repeats interleaved, so that a burst of load
-    on a shared machine hits them all alike and their ratios stay fair."""
+    on a shared machine hits them all alike and their ratios stay fair.
+
+    `warm`: every call has already run once (compiled), so no untimed call is made
+    first. `long_call`: a call whose first timed run takes longer than this many
+    seconds is not repeated; repeats filter bursts of load out of short calls, and a
+    call of seconds averages them over itself.
+    """
     numbers, best = {}, {}
     for name, (fn, args) in calls.items():
-        block(fn(*args))
+        if not warm:
+            block(fn(*args))
         start = time.perf_counter()
         block(fn(*args))
         best[name] = time.perf_counter() - start
         numbers[name] = max(1, int(min_time / max(best[name], 1e-9)))
     for _ in range(repeats):
         for name, (fn, args) in calls.items():
+            if best[name] > long_call:
+                continue
             out = None  # assigned below: numbers[name] ≥ 1
             start = time.perf_counter()
             for _ in range(numbers[name]):

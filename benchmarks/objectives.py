@@ -4,9 +4,13 @@ optimistix BFGS and Levenberg–Marquardt, chart gradient descent and the closed
     python benchmarks/objectives.py [--quick] [--readme] [--only wahba,pnp]
 
 Every objective is written the plain way (Σ over the pairs, no hand reduction), in
-float64, N independent problems per family (N = 1024, best of 3 repeats; `--quick`
-N = 128, 2 repeats; Wahba with n = 2000 pairs N/8), all methods of a family in one run
-with their timing repeats interleaved (`_common.best_times`):
+float64, N independent problems per family (N = 1024, best of 3 repeats; Wahba with
+n = 2000 pairs N/8), all methods of a family in one run with their timing repeats
+interleaved (`_common.best_times`; a call over `LONG_CALL` = 1 s, chart gradient descent
+on the harder families, is timed once). `--quick` is the smoke test: N = 128, 2 repeats,
+and of each family only the library's default path, optimistix BFGS and the closed form
+(`QUICK_METHODS`), since every method's first call (seconds of compilation) is most of
+a run; its "× best peer" is therefore against BFGS alone.
 
 | family | objective | start | closed form |
 |---|---|---|---|
@@ -569,16 +573,29 @@ FAMILIES: list[tuple[Callable, dict]] = [
 # -- running ---------------------------------------------------------------------------
 
 
-def run_family(family: Family, repeats: int) -> list[dict]:
-    """Every method of the family: its first call, then the interleaved timing repeats,
-    then success against the closed form or the best value found."""
+# `--quick` runs these methods of each family only (with the family's headline): the
+# first calls (tracing and compilation, seconds each) are most of a run's time.
+QUICK_METHODS = ("optimistix BFGS", "closed form (JAX)")
+# A method whose timed call takes longer than this (s) is timed once, not repeated
+# (`best_times`' `long_call`): chart gradient descent's 1000-step loops are most of the
+# suite's run time otherwise.
+LONG_CALL = 1.0
+
+
+def run_family(family: Family, repeats: int, quick: bool = False) -> list[dict]:
+    """Every method of the family (with `quick`, the headline and `QUICK_METHODS`): its
+    first call, then the interleaved timing repeats, then success against the closed
+    form or the best value found."""
+    if quick:
+        kept = {name: m for name, m in family.methods.items() if name == family.headline or name in QUICK_METHODS}
+        family = family._replace(methods=kept)
     outputs, calls = {}, {}
     for name, method in family.methods.items():
         start = time.perf_counter()
         out = block(method.call(*method.inputs))
         outputs[name] = (out, time.perf_counter() - start)
         calls[name] = (method.call, method.inputs)
-    times = best_times(calls, repeats=repeats)
+    times = best_times(calls, repeats=repeats, warm=True, long_call=LONG_CALL)
     value = jax.jit(jax.vmap(family.cost))
     values = {name: np.asarray(value(out[0], family.args)) for name, (out, _) in outputs.items()}
     stacked = np.stack(list(values.values()))
@@ -711,7 +728,7 @@ def main():
         family = make(np.random.default_rng(options.seed + index), n, **kwargs)
         if only and not any(word in family.name.lower() for word in only):
             continue
-        rows += run_family(family, repeats)
+        rows += run_family(family, repeats, quick=options.quick)
         print(f"  done {family.name} ({time.perf_counter() - start:.0f} s)", flush=True)
         # After every family, so that a run cut short keeps what it measured.
         write_json("objectives", options.quick, {"setup": {**info, "complete": False}, "rows": rows})
