@@ -161,20 +161,27 @@ def test_polynomial_of_objectives_as_written(moved, reduced, n, residual, seed):
         e = MOVED[moved](r, v)
         return REDUCED[reduced](u - e if residual else e, u, w)
 
+    @jax.jit  # one compilation, rather than one per eager einsum of the interpreter
+    def compare(y0, data, q):
+        expansion = _compress.polynomial_terms(fn, y0, data)
+        assert expansion is not None
+        terms, x0, _ = expansion
+        coefficients = _compress.fold_terms(terms, 4)
+
+        def polynomial(q):
+            return _compress.evaluate(coefficients, x0, q)
+
+        def objective(q):
+            return fn(mj.SO3(q), data)
+
+        return jax.vmap(jax.value_and_grad(polynomial))(q), jax.vmap(jax.value_and_grad(objective))(q)
+
     y0 = mj.SO3.random(jax.random.key(seed), dtype=jnp.float64)
-    expansion = _compress.polynomial_terms(fn, y0, (u, v, w))
-    assert expansion is not None
-    terms, x0, _ = expansion
-    coefficients = _compress.fold_terms(terms, 4)
-    for q in 1.5 * jax.random.normal(jax.random.key(seed + 1), (2, 4), dtype=jnp.float64):
-        expected = fn(mj.SO3(q), (u, v, w))
-        scale = 1 + abs(float(expected))
-        assert abs(float(_compress.evaluate(coefficients, x0, q)) - float(expected)) <= 1e-11 * scale
-        np.testing.assert_allclose(
-            jax.grad(lambda q: _compress.evaluate(coefficients, x0, q))(q),
-            jax.grad(lambda q: fn(mj.SO3(q), (u, v, w)))(q),
-            rtol=1e-9, atol=1e-10 * scale,
-        )  # fmt: skip
+    q = 1.5 * jax.random.normal(jax.random.key(seed + 1), (2, 4), dtype=jnp.float64)
+    (value, grad), (expected, expected_grad) = compare(y0, (u, v, w), q)
+    scale = 1 + np.abs(np.asarray(expected))
+    assert np.all(np.abs(np.asarray(value) - np.asarray(expected)) <= 1e-11 * scale)
+    np.testing.assert_allclose(grad, expected_grad, rtol=1e-9, atol=1e-10 * float(np.max(scale)))
 
 
 @pytest.mark.parametrize(
