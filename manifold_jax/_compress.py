@@ -841,6 +841,20 @@ def _sep_dot_general(eqn, values: list, data: _Data) -> _Sep | None:
     return _merge(terms, aval.shape, aval.dtype)
 
 
+def _is_full_self_contraction(eqn, values: list) -> bool:
+    """Whether a `dot_general` is Σ e ⊙ e over every axis of one small separable e."""
+    contracting, batch = eqn.params["dimension_numbers"]
+    a, b = values
+    return (
+        a is b
+        and isinstance(a, _Sep)
+        and _small(a)
+        and not any(batch)
+        and tuple(contracting[0]) == tuple(contracting[1])
+        and sorted(contracting[0]) == list(range(len(a.shape)))
+    )
+
+
 def _x_dependent(value) -> bool:
     return isinstance(value, (_Poly, _Sep, _Product, _SepSquare))
 
@@ -853,6 +867,8 @@ def _separable(eqn, values: list, m: int, data: _Data) -> list | None:
     x = [_x_dependent(v) for v in values]
     if name == "broadcast_in_dim" and len(values) == 1 and x[0]:
         return [_sep_broadcast(_as_sep(values[0], aval), eqn, data)]
+    if name == "dot_general" and _is_full_self_contraction(eqn, values):
+        return [_reduce_square(_SepSquare(values[0], aval), m, data)]  # einsum("ni,ni->", e, e)
     if (
         name == "dot_general"
         and any(x)
@@ -884,6 +900,8 @@ def _separable(eqn, values: list, m: int, data: _Data) -> list | None:
     if name in ("copy", "copy_p"):
         return [first]
     if name == "mul":
+        if values[0] is values[1] and _small(first):
+            return [_SepSquare(first, aval)]  # e * e, as e ** 2
         if all(x):
             a, b = (_as_sep(v, aval) for v in values)
             return [_sep_multiply(a, b, aval, m, data)] if _small(a) and _small(b) else None

@@ -121,7 +121,8 @@ def test_polynomial_equals_objective_off_the_sphere(seed, scale):
 # Ways users write the moved points R vᵢ (n × 3) and sums of squares of them: the
 # interpreter keeps the data's axis out of the coefficients through each of these
 # (broadcasts, cross products, slices, stacks, transposes, matrix products, weights,
-# division by data, partial sums), and must still give the objective's polynomial.
+# division by data, partial sums, e * e, einsum), and must still give the objective's
+# polynomial.
 MOVED = {
     "apply": lambda r, v: r.apply(v),
     "matrix": lambda r, v: v @ r.as_matrix().T,
@@ -133,6 +134,8 @@ MOVED = {
 REDUCED = {
     "squares": lambda e, u, w: jnp.sum(e**2),
     "square": lambda e, u, w: jnp.sum(jnp.square(e)),
+    "product": lambda e, u, w: jnp.sum(e * e),
+    "einsum": lambda e, u, w: jnp.einsum("ni,ni->", e, e),
     "weighted rows": lambda e, u, w: jnp.sum(w * jnp.sum(e**2, axis=-1)),
     "divided": lambda e, u, w: jnp.sum(e**2 / (1.0 + w[:, None])),
     "eq. 5": lambda e, u, w: jnp.sum(jnp.sum(u * e, axis=-1) ** 2),
@@ -191,8 +194,9 @@ def test_polynomial_of_objectives_as_written(moved, reduced, n, residual, seed):
         (weighted, True),
         (eq5, False),
         (lambda r, d: jnp.sum((d[0] - d[1] @ r.as_matrix().T) ** 2), False),
+        (lambda r, d: (lambda e: jnp.einsum("ni,ni->", e, e))(d[0] - r.apply(d[1])), False),
     ],
-    ids=["direct", "weighted", "eq. 5", "matrix"],
+    ids=["direct", "weighted", "eq. 5", "matrix", "einsum"],
 )
 def test_one_off_work_grows_like_the_moments(fn, weights):
     """The tensors' one-off work, counted by the interpreter, grows by a few dozen
