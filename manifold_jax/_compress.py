@@ -680,9 +680,9 @@ def _sep_reduce_sum(value: _Sep, eqn, data: _Data) -> _Sep:
         if d_only:
             d = data.op(("sum", id(d), d_only), (d,), lambda d=d: jnp.sum(d, axis=d_only, keepdims=True))
         factor = math.prod(value.shape[i] for i in neither)
+        # An axis on which neither varies is a broadcast: its sum is the value times its length.
         c = {
-            k: (jnp.sum(t, axis=tuple(i + 1 for i in c_only), keepdims=True) if c_only else t)
-            * (factor if factor != 1 else 1)
+            k: (jnp.sum(t, axis=tuple(i + 1 for i in c_only), keepdims=True) if c_only else t) * factor
             for k, t in c.items()
         }
         if not shared:
@@ -1106,10 +1106,10 @@ def _worth_it(counter: _Counter, coefficients: int, tangent_dim: int) -> bool:
     over the polynomial's coefficients, each pass `_WORK_PER_COEFFICIENT` operations per
     coefficient (the monomials and their derivatives). The constants were set from the
     timings in benchmarks/NOTES.md ("Objectives as you write them"): the direct Wahba
-    objective on SO(3) is compressed from about 20 points on, where the two paths cost
-    about the same, the three-point `objectives.wahba_cost` is not, and on SE(3) (330
-    coefficients) a point-to-point objective is compressed from about 60 points on
-    (measured: slower compressed at 20 points, faster at 200).
+    objective on SO(3) is compressed from about 20 points on, the three-point
+    `objectives.wahba_cost` is not, and on SE(3) (330 coefficients) a point-to-point
+    objective from about 60 points on; at those sizes the two paths measured about the
+    same, and the compressed one cheaper above them.
     """
     passes = _STEPS * _PASSES_PER_DIRECTION * tangent_dim
     plain = passes * counter.forward
