@@ -1,10 +1,13 @@
-"""Reading and writing 3-D pose graphs in the g2o text format.
+"""Reading and writing 3-D pose graphs in the g2o text format, and reading TORO's.
 
-Two line types are understood, as g2o and GTSAM's `readG2o(path, is3D=True)` write
-and read them (one record per line, whitespace-separated):
+Four line types are understood, as g2o, TORO/iSAM and GTSAM's
+`readG2o(path, is3D=True)` write and read them (one record per line,
+whitespace-separated):
 
     VERTEX_SE3:QUAT id x y z qx qy qz qw
     EDGE_SE3:QUAT i j x y z qx qy qz qw I11 I12 … I16 I22 … I66
+    VERTEX3 id x y z roll pitch yaw
+    EDGE3 i j x y z roll pitch yaw I11 I12 … I16 I22 … I66
 
 A vertex is a pose T = ⟨R, t⟩ (x ↦ R x + t, R the rotation of the quaternion, stored
 scalar-last). An edge from vertex i to j measures T_ij ≈ T_i⁻¹ T_j and carries the
@@ -18,12 +21,26 @@ so the cost `mj.objectives.pose_graph_cost` of a file read here is GTSAM's
 rotation error by the quaternion's vector part, about half the rotation vector; as
 GTSAM, this reader keeps the numbers and uses them with the logarithm.)
 
+**TORO/iSAM lines** (`VERTEX3`, `EDGE3`: the 3-D benchmarks such as `sphere2500.txt`
+shipped in GTSAM's `Data/`) are read exactly as GTSAM's `readG2o` reads them, so that
+the costs agree: the rotation is R = Rz(yaw) Ry(pitch) Rx(roll) (GTSAM's
+`Rot3::Ypr(yaw, pitch, roll)`), and the 21 information entries are taken in GTSAM's
+own (rotation, translation) order, unpermuted. The formats may be mixed in one file;
+`write` writes the g2o types. A file of edges only (as `sphere2500.txt`) carries no
+initial estimate: its vertices are the ids its edges name, in increasing order, all
+at the identity pose; start from `mj.objectives.pose_graph_initialisation(graph)`.
+
 **Decisions on input.** Anything unexpected raises a `ValueError` naming the file,
 the line number and what was expected, before anything is returned (nothing is
 loaded partially):
 
-- a line with the wrong number of fields, a field that is not a number (or not an
-    integer id), or a number that is not finite;
+- text that is not UTF-8 (the offending byte and its column are named), or, outside
+    comments, a character that is not ASCII (non-ASCII digits such as '٣' or
+    non-ASCII spaces); a byte-order mark at the start of the file is skipped;
+- a line with the wrong number of fields, a field that is not a number (decimal, as
+    C's `strtod` reads it: Python's digit-group underscores, '1_0', are refused), an id
+    that is not ASCII decimal digits or not below 2⁶³ (ids are kept as int64), or a
+    number that is not finite;
 - a vertex id defined twice, or an edge naming a vertex no line defines (vertices may
     come after the edges that use them), or an edge from a vertex to itself;
 - a zero quaternion; other quaternions are normalised (files print them rounded),
@@ -31,7 +48,7 @@ loaded partially):
     `write` then `read` returns the very numbers written;
 - an information matrix that is not positive definite (its Cholesky factorisation
     fails): a zero or singular information has no Gaussian meaning;
-- a file with no vertex;
+- a file with neither vertices nor edges;
 - any other tag (`FIX`, `VERTEX_SE2`, …), unless `unknown="skip"`, which skips those
     lines and warns once with the count of each skipped tag.
 
@@ -41,31 +58,49 @@ the order of their lines, and kept in `G2OFile.ids` for `write`.
 """
 
 import os
-import tempfile
 import warnings
 from collections import Counter
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from ._coupled import PoseGraph
+from ._files import AtomicFile
 from ._misc import floating
 from ._se3 import SE3
 from ._so3 import SO3
 
 __all__ = ["G2OFile", "read", "write"]
 
-_VERTEX = "VERTEX_SE3:QUAT"
-_EDGE = "EDGE_SE3:QUAT"
-_VERTEX_FIELDS = 9  # tag, id, 7 numbers
-_EDGE_FIELDS = 31  # tag, two ids, 7 numbers, 21 information entries
-_POSE_NAMES = "x y z qx qy qz qw".split()
-_EDGE_NAMES = _POSE_NAMES + [f"information entry {k + 1}" for k in range(21)]
+_VERTEX, _EDGE = "VERTEX_SE3:QUAT", "EDGE_SE3:QUAT"
+_VERTEX3, _EDGE3 = "VERTEX3", "EDGE3"
+_QUATERNION = "x y z qx qy qz qw".split()
+_EULER = "x y z roll pitch yaw".split()
+_INFORMATION = [f"information entry {k + 1}" for k in range(21)]
+_LARGEST_ID = 2**63 - 1  # ids are kept as int64
 _UPPER = np.triu_indices(6)
 # (t, R) ↔ (R, t): the permutation is its own inverse.
 _SWAP = np.array([3, 4, 5, 0, 1, 2])
+
+
+class _Tag(NamedTuple):
+    vertices: int  # how many vertex ids follow the tag: 1 for a vertex, 2 for an edge
+    names: list[str]  # the number fields after the ids
+    euler: bool  # roll pitch yaw (TORO) rather than a quaternion
+    layout: str
+
+
+_TAGS = {
+    _VERTEX: _Tag(1, _QUATERNION, False, "id x y z qx qy qz qw"),
+    _VERTEX3: _Tag(1, _EULER, True, "id x y z roll pitch yaw"),
+    _EDGE: _Tag(2, _QUATERNION + _INFORMATION, False, "i j x y z qx qy qz qw and 21 information entries"),
+    _EDGE3: _Tag(2, _EULER + _INFORMATION, True, "i j x y z roll pitch yaw and 21 information entries"),
+}
+_VERTEX_TAGS = f"{_VERTEX} or {_VERTEX3}"
+_ALL_TAGS = f"{_VERTEX}, {_EDGE}, {_VERTEX3} or {_EDGE3}"
 
 
 class G2OFile(eqx.Module):
@@ -96,23 +131,39 @@ class _Error(Exception):
 
 
 def _id(token: str, line: int, what: str) -> int:
-    try:
-        value = int(token)
-    except ValueError:
-        raise _Error(line, f"expected an integer vertex id for {what}, got {token!r}") from None
-    if value < 0:
-        raise _Error(line, f"expected a non-negative vertex id for {what}, got {value}")
+    """An ASCII decimal integer in 0..2⁶³−1 (`int` alone would take '٣', '+3', '1_0')."""
+    negative = token.startswith("-")
+    digits = token[1:] if negative else token
+    if not (digits.isascii() and digits.isdigit()):
+        raise _Error(line, f"expected an integer vertex id for {what}, got {token!r}")
+    if negative:
+        raise _Error(line, f"expected a non-negative vertex id for {what}, got {token}")
+    value = int(token)
+    if value > _LARGEST_ID:
+        raise _Error(line, f"expected a vertex id below 2**63 for {what}, got {token}")
     return value
 
 
-def _fields(tokens: list[str], expected: int, tag: str, layout: str, line: int) -> None:
-    if len(tokens) != expected:
-        raise _Error(line, f"expected {expected} fields for {tag} ({layout}), got {len(tokens)}")
+def _text(text: str, line: int, comment: bool) -> None:
+    """Refuse a line that is not UTF-8 (its undecodable bytes arrive as surrogate
+    escapes), or, outside comments, not ASCII."""
+    for column, char in enumerate(text, start=1):
+        if "\udc80" <= char <= "\udcff":
+            raise _Error(line, f"expected UTF-8 text, got the byte 0x{ord(char) - 0xDC00:02x} at column {column}")
+    if not comment:
+        column, char = next((c, char) for c, char in enumerate(text, start=1) if not char.isascii())
+        raise _Error(line, f"expected ASCII characters outside comments, got {char!r} at column {column}")
 
 
 def _numbers(rows: list[list[str]], lines: list[int], names: Sequence[str]) -> np.ndarray:
     """The rows of number fields as a float64 array (n, len(names)), converted in bulk;
-    the first field that is not a finite number is named with its line."""
+    the first field that is not a finite number is named with its line. (NumPy, as
+    Python, would read '1_0' as 10: underscores are refused first.)"""
+    if any("_" in token for row in rows for token in row):
+        for row, line in zip(rows, lines):
+            for token, name in zip(row, names):
+                if "_" in token:
+                    raise _Error(line, f"expected a number for {name}, got {token!r}")
     try:
         values = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
     except ValueError:
@@ -140,51 +191,118 @@ def _quaternions(xyzw: np.ndarray, lines: list[int]) -> np.ndarray:
     return np.where(unit, q, q / norm)
 
 
+def _from_euler(roll_pitch_yaw: np.ndarray) -> np.ndarray:
+    """wxyz of R = Rz(yaw) Ry(pitch) Rx(roll), GTSAM's `Rot3::Ypr(yaw, pitch, roll)`
+    for TORO's `roll pitch yaw`: the product of the three half-angle quaternions."""
+    half = roll_pitch_yaw / 2
+    (cr, cp, cy), (sr, sp, sy) = np.cos(half).T, np.sin(half).T
+    q = np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=1,
+    )
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+class _Lines:
+    """The lines of one tag: their numbers, vertex ids, number fields, and positions
+    among the vertices (or edges) of the file."""
+
+    def __init__(self):
+        self.lines, self.ids, self.rows, self.positions = [], [], [], []
+
+    def poses(self, tag: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The translations (n, 3), rotations wxyz (n, 4) and the remaining numbers."""
+        spec = _TAGS[tag]
+        values = _numbers(self.rows, self.lines, spec.names).reshape(-1, len(spec.names))
+        if spec.euler:
+            return values[:, :3], _from_euler(values[:, 3:6]), values[:, 6:]
+        return values[:, :3], _quaternions(values[:, 3:7], self.lines), values[:, 7:]
+
+
+def _symmetric(upper: np.ndarray) -> np.ndarray:
+    """The symmetric 6×6 matrices of 21 upper-triangular entries, row by row."""
+    matrices = np.zeros((len(upper), 6, 6))
+    matrices[:, _UPPER[0], _UPPER[1]] = upper
+    matrices[:, _UPPER[1], _UPPER[0]] = upper
+    return matrices
+
+
 def _parse(path: str, unknown: str):
-    vertex_ids: dict[int, int] = {}  # id -> line
-    vertex_lines, vertex_rows = [], []
-    edge_lines, edge_ids, edge_rows = [], [], []
+    by_tag = {tag: _Lines() for tag in _TAGS}
+    vertex_lines: dict[int, int] = {}  # id -> line
+    edge_count = 0
     skipped: Counter = Counter()
-    with open(path, encoding="utf-8") as file:
+    # utf-8-sig: a leading byte-order mark is not part of the first tag.
+    with open(path, encoding="utf-8-sig", errors="surrogateescape") as file:
         for number, text in enumerate(file, start=1):
             tokens = text.split()
-            if not tokens or tokens[0].startswith("#"):
+            comment = not tokens or tokens[0].startswith("#")
+            if not text.isascii():
+                _text(text, number, comment)
+            if comment:
                 continue
             tag = tokens[0]
-            if tag == _VERTEX:
-                _fields(tokens, _VERTEX_FIELDS, tag, "id x y z qx qy qz qw", number)
+            spec = _TAGS.get(tag)
+            if spec is None:
+                if unknown == "skip":
+                    skipped[tag] += 1
+                    continue
+                raise _Error(
+                    number,
+                    f"expected a {_ALL_TAGS} line, got tag {tag!r} (pass unknown='skip' to skip lines with other tags)",
+                )
+            expected = 1 + spec.vertices + len(spec.names)
+            if len(tokens) != expected:
+                raise _Error(number, f"expected {expected} fields for {tag} ({spec.layout}), got {len(tokens)}")
+            lines = by_tag[tag]
+            if spec.vertices == 1:
                 vertex = _id(tokens[1], number, "the vertex")
-                if vertex in vertex_ids:
-                    raise _Error(number, f"vertex id {vertex} is defined twice (first on line {vertex_ids[vertex]})")
-                vertex_ids[vertex] = number
-                vertex_lines.append(number)
-                vertex_rows.append(tokens[2:])
-            elif tag == _EDGE:
-                _fields(tokens, _EDGE_FIELDS, tag, "i j x y z qx qy qz qw and 21 information entries", number)
+                if vertex in vertex_lines:
+                    raise _Error(number, f"vertex id {vertex} is defined twice (first on line {vertex_lines[vertex]})")
+                lines.positions.append(len(vertex_lines))
+                vertex_lines[vertex] = number
+                lines.ids.append(vertex)
+            else:
                 a = _id(tokens[1], number, "the edge's first vertex")
                 b = _id(tokens[2], number, "the edge's second vertex")
                 if a == b:
                     raise _Error(number, f"expected an edge between two vertices, got vertex {a} to itself")
-                edge_lines.append(number)
-                edge_ids.append((a, b))
-                edge_rows.append(tokens[3:])
-            elif unknown == "skip":
-                skipped[tag] += 1
-            else:
-                raise _Error(
-                    number,
-                    f"expected a {_VERTEX} or {_EDGE} line, got tag {tag!r} "
-                    "(pass unknown='skip' to skip lines with other tags)",
-                )
-    vertices = _numbers(vertex_rows, vertex_lines, _POSE_NAMES)
-    edges = _numbers(edge_rows, edge_lines, _EDGE_NAMES)
-    vertex_wxyz = _quaternions(vertices[:, 3:], vertex_lines)
-    edge_wxyz = _quaternions(edges[:, 3:7], edge_lines)
-    return (
-        (list(vertex_ids), vertices[:, :3], vertex_wxyz),
-        (edge_lines, edge_ids, edges[:, :3], edge_wxyz, edges[:, 7:]),
-        skipped,
-    )
+                lines.positions.append(edge_count)
+                edge_count += 1
+                lines.ids.append((a, b))
+            lines.lines.append(number)
+            lines.rows.append(tokens[1 + spec.vertices :])
+
+    k = len(vertex_lines)
+    vertex_t, vertex_q = np.zeros((k, 3)), np.tile([1.0, 0, 0, 0], (k, 1))
+    edge_lines, pairs = np.zeros(edge_count, int), [(0, 0)] * edge_count
+    edge_t, edge_q, information = np.zeros((edge_count, 3)), np.zeros((edge_count, 4)), np.zeros((edge_count, 6, 6))
+    for tag, spec in _TAGS.items():
+        lines = by_tag[tag]
+        if not lines.lines:
+            continue
+        where = np.array(lines.positions)
+        t, q, rest = lines.poses(tag)
+        if spec.vertices == 1:
+            vertex_t[where], vertex_q[where] = t, q
+            continue
+        edge_t[where], edge_q[where], edge_lines[where] = t, q, lines.lines
+        for position, pair in zip(lines.positions, lines.ids):
+            pairs[position] = pair
+        matrices = _symmetric(rest)
+        # g2o's EDGE_SE3:QUAT is in (t, R) order; GTSAM reads TORO's EDGE3 as it stands.
+        information[where] = matrices if spec.euler else matrices[:, _SWAP][:, :, _SWAP]
+    ids = list(vertex_lines)
+    if not ids:
+        # A file of edges only (TORO's sphere2500.txt) has no initial estimate.
+        ids = sorted({vertex for pair in pairs for vertex in pair})
+        vertex_t, vertex_q = np.zeros((len(ids), 3)), np.tile([1.0, 0, 0, 0], (len(ids), 1))
+    return (ids, vertex_t, vertex_q), (edge_lines.tolist(), pairs, edge_t, edge_q, information), skipped
 
 
 def _positive_definite(matrices: np.ndarray) -> np.ndarray:
@@ -205,8 +323,8 @@ def _positive_definite(matrices: np.ndarray) -> np.ndarray:
 
 
 def read(path: str | os.PathLike, *, dtype=None, unknown: str = "error") -> G2OFile:
-    """Read a 3-D pose graph from a g2o file (see the module for the format and the
-    decisions on malformed input).
+    """Read a 3-D pose graph from a g2o or TORO file (see the module for the formats
+    and the decisions on malformed input).
 
     **Arguments:**
 
@@ -214,8 +332,8 @@ def read(path: str | os.PathLike, *, dtype=None, unknown: str = "error") -> G2OF
     - `dtype`: the floating dtype of the arrays; default JAX's (float32 unless x64 is
         enabled). The file is parsed in float64 either way.
     - `unknown`: `"error"` (default) refuses a line with any tag other than
-        `VERTEX_SE3:QUAT` and `EDGE_SE3:QUAT`; `"skip"` skips such lines (`FIX`, 2-D
-        types, …) and warns with their counts.
+        `VERTEX_SE3:QUAT`, `EDGE_SE3:QUAT`, `VERTEX3` and `EDGE3`; `"skip"` skips such
+        lines (`FIX`, 2-D types, …) and warns with their counts.
 
     **Returns:** a `G2OFile` (poses, graph, ids).
 
@@ -225,18 +343,14 @@ def read(path: str | os.PathLike, *, dtype=None, unknown: str = "error") -> G2OF
         raise ValueError(f"g2o.read: unknown must be 'error' or 'skip'; got {unknown!r}.")
     path = os.fspath(path)
     try:
-        (ids, translation, wxyz), (lines, pairs, t_edge, q_edge, upper), skipped = _parse(path, unknown)
+        (ids, translation, wxyz), (lines, pairs, t_edge, q_edge, information), skipped = _parse(path, unknown)
         if not ids:
-            raise _Error(0, f"expected at least one {_VERTEX} line, found none")
+            raise _Error(0, f"expected at least one {_ALL_TAGS} line, found none")
         index = {vertex: k for k, vertex in enumerate(ids)}
         for number, pair in zip(lines, pairs):
             for vertex in pair:
                 if vertex not in index:
-                    raise _Error(number, f"expected a vertex id defined by a {_VERTEX} line, got {vertex}")
-        m = len(lines)
-        information = np.zeros((m, 6, 6))
-        information[:, _UPPER[0], _UPPER[1]] = upper
-        information[:, _UPPER[1], _UPPER[0]] = upper
+                    raise _Error(number, f"expected a vertex id defined by a {_VERTEX_TAGS} line, got {vertex}")
         good = _positive_definite(information)
         if not good.all():
             raise _Error(lines[int(np.flatnonzero(~good)[0])], "expected a positive-definite information matrix")
@@ -247,30 +361,18 @@ def read(path: str | os.PathLike, *, dtype=None, unknown: str = "error") -> G2OF
         summary = ", ".join(f"{count} {tag}" for tag, count in skipped.items())
         warnings.warn(f"g2o.read: {path}: skipped lines with unsupported tags: {summary}.", stacklevel=2)
     dtype = floating(0.0, dtype).dtype
+    m = len(lines)
     poses = SE3(SO3(jnp.asarray(wxyz, dtype)), jnp.asarray(translation, dtype))
     i = np.array([index[a] for a, _ in pairs], dtype=np.int32).reshape(m)
     j = np.array([index[b] for _, b in pairs], dtype=np.int32).reshape(m)
-    information = information[:, _SWAP][:, :, _SWAP]
     measurements = SE3(SO3(jnp.asarray(q_edge, dtype)), jnp.asarray(t_edge, dtype))
     graph = PoseGraph(jnp.asarray(i), jnp.asarray(j), measurements, jnp.asarray(information, dtype), num_nodes=len(ids))
-    ids = np.array(ids, dtype=np.int64)
-    return G2OFile(poses=poses, graph=graph, ids=ids)
+    return G2OFile(poses=poses, graph=graph, ids=np.array(ids, dtype=np.int64))
 
 
 def _format(rows: np.ndarray) -> list[str]:
     """Each row's numbers, shortest round-trip repr, space-separated."""
     return [" ".join(map(repr, row)) for row in rows.tolist()]
-
-
-def _mode(path: str) -> int:
-    """The permissions the file should get: those of the file it replaces, else the
-    default of a new file under the process's umask (mkstemp's are 0600)."""
-    try:
-        return os.stat(path).st_mode & 0o7777
-    except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        return 0o666 & ~umask
 
 
 def write(path: str | os.PathLike, poses: SE3, graph: PoseGraph, *, ids=None) -> None:
@@ -282,7 +384,9 @@ def write(path: str | os.PathLike, poses: SE3, graph: PoseGraph, *, ids=None) ->
     g2o's (translation, rotation) order, the upper triangle of P Ω Pᵀ (Ω is taken to
     be symmetric, as `PoseGraph` checks). The file is written to a temporary file in the
     same directory and moved over `path` (`os.replace`): a reader never sees half a
-    file, and an error leaves any earlier file untouched.
+    file, and an error leaves any earlier file untouched. A `path` that exists and is
+    not a regular file (a directory, a device, a FIFO) is refused with a `ValueError`;
+    a symbolic link is followed, and the file it names replaced.
 
     **Arguments:**
 
@@ -313,17 +417,9 @@ def write(path: str | os.PathLike, poses: SE3, graph: PoseGraph, *, ids=None) ->
     i, j = ids[np.asarray(graph.i)], ids[np.asarray(graph.j)]
     lines = [f"{_VERTEX} {v} {row}" for v, row in zip(ids.tolist(), _format(vertex_rows))]
     lines += [f"{_EDGE} {a} {b} {row}" for a, b, row in zip(i.tolist(), j.tolist(), _format(edge_rows))]
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    descriptor, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".g2o")
+    text = ("\n".join(lines) + "\n").encode("utf-8")
     try:
-        os.chmod(temporary, _mode(path))
-        with os.fdopen(descriptor, "w", encoding="utf-8") as file:
-            file.write("\n".join(lines) + "\n")
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
+        with AtomicFile(path, suffix=".g2o") as output:
+            output.commit(lambda file: file.write(text))
+    except ValueError as error:
+        raise ValueError(f"g2o.write: {error}.") from None
