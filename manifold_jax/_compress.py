@@ -58,6 +58,7 @@ objectives (a three-point Wahba) are left alone.
 import functools as ft
 import itertools as it
 import math
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -82,6 +83,9 @@ _PASSES_PER_DIRECTION = 4
 # constant per solve underrated the 330-coefficient quartic of SE(3) (m = 7).
 _WORK_PER_COEFFICIENT = 12.4
 _POLY_WEIGHT = 0.1  # the polynomial arithmetic is mostly wide, fused or matrix-product work
+# The most polynomial arithmetic (elements, as `_Counter.poly` counts them) a compression
+# may cost: the tensors are built inside the compiled solve, and this bounds its memory.
+_MAX_WORK = 10**7
 
 
 class NotPolynomial(Exception):
@@ -145,11 +149,9 @@ _LINEAR: dict[str, Callable[[int], tuple[int, ...]]] = {
             "broadcast_in_dim",
             "transpose",
             "squeeze",
-            "expand_dims",
             "slice",
             "reduce_sum",
             "copy",
-            "copy_p",
             "rev",
             "pad",
             "cumsum",
@@ -157,7 +159,6 @@ _LINEAR: dict[str, Callable[[int], tuple[int, ...]]] = {
             "split",
             "real",
             "conj",
-            "reduce_precision",
         )
     },  # fmt: skip
     "convert_element_type": lambda n: (0,),
@@ -168,11 +169,11 @@ _LINEAR: dict[str, Callable[[int], tuple[int, ...]]] = {
     "div": lambda n: (0,),  # a polynomial divided by data; division *by* x is not polynomial
 }
 _BILINEAR = ("mul", "dot_general")
-_CALLS = {
-    "jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
-    "remat": "jaxpr", "checkpoint": "jaxpr", "custom_jvp_call": "call_jaxpr",
-    "custom_vjp_call": "call_jaxpr", "custom_vjp_call_jaxpr": "fun_jaxpr",
-}  # fmt: skip
+# Calls whose body is interpreted in place: the value is the body's. Functions with a
+# custom derivative rule (`custom_jvp_call`, `custom_vjp_call`) are not here: their
+# polynomial would replace the user's rule by the derivative of the body, so they
+# are "not a polynomial" and solved as written.
+_CALLS = {"jit": "jaxpr", "closed_call": "call_jaxpr", "remat2": "jaxpr"}
 
 
 @ft.cache
@@ -203,9 +204,18 @@ def _zeros_like_term(k: int, m: int, aval):
     return jnp.zeros((m**k, *aval.shape), aval.dtype)
 
 
-def _bind(eqn, *values):
+def _bind(eqn, *values, **overrides):
     with eqn.ctx.manager:
-        return eqn.primitive.bind(*values, **eqn.primitive.get_bind_params(eqn.params))
+        return eqn.primitive.bind(*values, **{**eqn.primitive.get_bind_params(eqn.params), **overrides})
+
+
+def _linear_parameters(eqn, k: int) -> dict:
+    """Parameters of a linear primitive applied to the degree-k coefficients. A gather
+    that fills out-of-bounds positions with a constant is affine, not linear: the
+    constant belongs to the degree-0 term only, the other degrees get zero there."""
+    if k > 0 and eqn.primitive.name == "gather" and eqn.params.get("mode") == jax.lax.GatherScatterMode.FILL_OR_DROP:
+        return {"fill_value": 0}
+    return {}
 
 
 def _apply_linear(eqn, invals, positions, m: int, counter: _Counter) -> list:
@@ -226,7 +236,8 @@ def _apply_linear(eqn, invals, positions, m: int, counter: _Counter) -> list:
             else:  # and contributes nothing to the others
                 operands.append(jnp.zeros_like(value))
                 axes.append(None)
-        results = jax.vmap(lambda *ops: _bind(eqn, *ops), in_axes=axes, out_axes=0)(*operands)
+        overrides = _linear_parameters(eqn, k)
+        results = jax.vmap(lambda *ops: _bind(eqn, *ops, **overrides), in_axes=axes, out_axes=0)(*operands)
         results = results if eqn.primitive.multiple_results else [results]
         for out, result, var in zip(outs, results, eqn.outvars):
             out[k] = result
@@ -897,7 +908,7 @@ def _separable(eqn, values: list, m: int, data: _Data) -> list | None:
         return [_sep_add(values, (1, -1), eqn)]
     if name == "neg":
         return [_Sep([({k: -t for k, t in c.items()}, d) for c, d in first.terms], first.shape, first.dtype)]
-    if name in ("copy", "copy_p"):
+    if name == "copy":
         return [first]
     if name == "mul":
         if values[0] is values[1] and _small(first):
@@ -953,9 +964,9 @@ def _eval(jaxpr, consts, invals, m: int, counter: _Counter):
             continue
         if (
             name == "mul"
-            and any(isinstance(v, _Product) for v in values)
-            and not any(isinstance(v, _Poly | _Sep) for v in values)
-        ):
+            and sum(isinstance(v, _Product) for v in values) == 1
+            and sum(_x_dependent(v) for v in values) == 1
+        ):  # a product scaled by data (a product of products is expanded below)
             scaled = _scale_product(eqn, values, m, counter)
             if scaled is not None:
                 env[eqn.outvars[0]] = scaled
@@ -1097,28 +1108,12 @@ class _Compressed(eqx.Module):
         return evaluate(coefficients, x0, x)
 
 
-def _worth_it(counter: _Counter, coefficients: int, tangent_dim: int) -> bool:
-    """Compress when a plain solve would cost more than the compressed one.
-
-    A plain step differentiates the objective forward-over-reverse, about
-    `_PASSES_PER_DIRECTION` evaluations per tangent direction, over `_STEPS` steps;
-    the compressed solve pays the polynomial arithmetic once and then the same passes
-    over the polynomial's coefficients, each pass `_WORK_PER_COEFFICIENT` operations per
-    coefficient (the monomials and their derivatives). The constants were set from the
-    timings in benchmarks/NOTES.md ("Objectives as you write them"): the direct Wahba
-    objective on SO(3) is compressed from about 20 points on, the three-point
-    `objectives.wahba_cost` is not, and on SE(3) (330 coefficients) a point-to-point
-    objective from about 60 points on; at those sizes the two paths measured about the
-    same, and the compressed one cheaper above them.
-    """
-    passes = _STEPS * _PASSES_PER_DIRECTION * tangent_dim
-    plain = passes * counter.forward
-    compressed = counter.poly * _POLY_WEIGHT + passes * coefficients * _WORK_PER_COEFFICIENT
-    return compressed < plain
-
-
 def compress(fn: Callable, y0: PyTree, args: Any, tangent_dim: int, force: bool = False):
     """`(compressed_fn, compressed_args)` for `fn` at `y0`, or `None` to use `fn` as it is.
+
+    Called while the solve is traced (`mj.minimise` is jitted), so the tensors are
+    operations of the compiled solve, computed once per solve. The decision comes
+    first and builds nothing (`decide`).
 
     **Arguments:**
 
@@ -1126,14 +1121,120 @@ def compress(fn: Callable, y0: PyTree, args: Any, tangent_dim: int, force: bool 
     - `tangent_dim`: the dimension of the chart (for the cost estimate).
     - `force`: compress whenever it is exact, whatever the cost estimate says.
     """
+    if not decide(fn, y0, args, tangent_dim, force):
+        return None
     found = polynomial_terms(fn, y0, args)
-    if found is None:
+    if found is None:  # the decision was cached for a closure whose jaxpr has changed since
         return None
-    terms, x0, counter = found
-    m = x0.size
-    if m ** max(terms) > _MAX_TENSOR:
-        return None
-    coefficients = fold_terms(terms, m)
-    if not force and not _worth_it(counter, sum(c.size for c in coefficients.values()), tangent_dim):
-        return None
-    return _Compressed(), (coefficients, x0)
+    terms, x0, _ = found
+    return _Compressed(), (fold_terms(terms, x0.size), x0)
+
+
+def agreement(fn: Callable, args: Any, y: PyTree, compressed_args, compressed_value):
+    """The user's objective at `y` and whether the compressed one agrees with it there.
+
+    The evidence that the compression kept the objective, in the compiled solve: the two
+    values must agree to the rounding level of the polynomial's evaluation, a few ulps of
+    Σ|cₖ,α|·|δ^α| (the size of the terms whose sum it is) and of the value itself.
+
+    **Returns:**
+
+    `(value, agrees)`: `fn(y, args)` and a boolean scalar.
+    """
+    coefficients, x0 = compressed_args
+    value = fn(y, args)
+    leaves, _, _ = _float_leaves(y)
+    delta = jnp.concatenate([jnp.ravel(leaf).astype(x0.dtype) for leaf in leaves]) - x0
+    magnitude = evaluate({k: jnp.abs(c) for k, c in coefficients.items()}, jnp.zeros_like(x0), jnp.abs(delta))
+    tolerance = 64 * jnp.finfo(x0.dtype).eps * (magnitude + jnp.abs(value))
+    return value, jnp.abs(value - compressed_value) <= tolerance
+
+
+# Decisions made, per objective and the shapes and dtypes of its inputs. Bounded; an
+# objective that cannot be hashed (an equinox Module holding arrays) is decided anew.
+_DECISIONS: dict = {}
+_MAX_DECISIONS = 256
+
+
+def _signature(tree: PyTree):
+    leaves, treedef = jax.tree.flatten(tree)
+    return treedef, tuple((np.shape(leaf), jnp.result_type(leaf)) for leaf in leaves)
+
+
+def decide(fn: Callable, y0: PyTree, args: Any, tangent_dim: int, force: bool = False) -> bool:
+    """Whether to compress: `fn` is exactly a polynomial of degree ≤ `_MAX_DEGREE`, its
+    tensors are within `_MAX_TENSOR`, and (unless `force`) the compressed solve is
+    estimated cheaper (`_worth_it`).
+
+    Bounded before it starts: the size cap is applied to the point's dimension first,
+    so a pose graph (thousands of leaves) is refused from its shapes alone, and the
+    interpretation runs under `jax.eval_shape`, which allocates nothing. Automatically
+    (`force=False`) only in double precision. The result is
+    cached per objective and input shapes. An exception of the interpreter other than
+    "not a polynomial" is a defect of the compression, never of the user's objective:
+    it gives one warning and the plain path.
+    """
+    leaves, _, _ = _float_leaves(y0)
+    m = sum(math.prod(np.shape(leaf)) for leaf in leaves)
+    if m == 0 or m**2 > _MAX_TENSOR:  # no leaves, or even a quadratic's tensor too large
+        return False
+    if not force and jnp.result_type(*leaves) != jnp.float64:
+        # The expanded polynomial's value near the solution is a difference of its terms:
+        # single precision loses it to cancellation, so only `compress=True` asks for it.
+        return False
+    try:
+        key = (fn, _signature(y0), _signature(args), tangent_dim, force)
+        hash(key)
+    except TypeError:
+        key = None
+    if key is not None and key in _DECISIONS:
+        return _DECISIONS[key]
+    outcome = []
+
+    def analyse(y, a):
+        found = polynomial_terms(fn, y, a)
+        if found is None:
+            outcome.append(False)
+        else:
+            terms, _, counter = found
+            tensor = m ** max(terms)
+            coefficients = sum(math.comb(m + k - 1, k) for k in terms)
+            outcome.append(
+                tensor <= _MAX_TENSOR
+                and counter.poly <= _MAX_WORK
+                and (force or _worth_it(counter, coefficients, tangent_dim))
+            )
+        return 0
+
+    try:
+        jax.eval_shape(analyse, y0, args)
+    except Exception as error:  # noqa: BLE001 (any defect of the interpreter: the plain path)
+        warnings.warn(
+            f"manifold_jax: the compression analysis failed ({type(error).__name__}: {error}); "
+            "solving the objective as written (compress=False skips the analysis).",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+        outcome = [False]
+    if key is not None:
+        if len(_DECISIONS) >= _MAX_DECISIONS:
+            _DECISIONS.pop(next(iter(_DECISIONS)))
+        _DECISIONS[key] = outcome[0]
+    return outcome[0]
+
+
+def _worth_it(counter: _Counter, coefficients: int, tangent_dim: int) -> bool:
+    """Compress when a plain solve would cost more than the compressed one.
+
+    A plain step differentiates the objective forward-over-reverse, about
+    `_PASSES_PER_DIRECTION` evaluations per tangent direction, over `_STEPS` steps;
+    the compressed solve pays the polynomial arithmetic once and then the same passes
+    over the polynomial's coefficients, each pass `_WORK_PER_COEFFICIENT` operations per
+    coefficient (the monomials and their derivatives). The constants are set so that
+    the choice matches `python benchmarks/compress.py` (compressed against plain at
+    20 and 2000 points, SO(3) and SE(3); figures in benchmarks/NOTES.md).
+    """
+    passes = _STEPS * _PASSES_PER_DIRECTION * tangent_dim
+    plain = passes * counter.forward
+    compressed = counter.poly * _POLY_WEIGHT + passes * coefficients * _WORK_PER_COEFFICIENT
+    return compressed < plain

@@ -5,6 +5,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import PyTree
 
@@ -42,14 +43,51 @@ _NOT_A_MINIMUM_MESSAGE = (
 )
 
 
+_DISAGREES_MESSAGE = (
+    "manifold_jax: the compressed form of the objective disagrees with the objective at "
+    "the solution, so the solution is not shown to be a minimum of the objective as "
+    "written; pass compress=False (and please report the objective)."
+)
+
+
 def _solve(solve: Callable, *solve_args, throw: bool, **kwargs) -> optx.Solution:
     """Run an optimistix entry point with throw=False and raise afterwards, so that a
     stop without evidence of a minimum gets a message of its own."""
-    sol = solve(*solve_args, throw=False, **kwargs)
+    return _raise(solve(*solve_args, throw=False, **kwargs), throw)
+
+
+def _raise(sol: optx.Solution, throw: bool) -> optx.Solution:
     if throw:
         sol = eqx.error_if(sol, sol.result == NOT_A_MINIMUM, _NOT_A_MINIMUM_MESSAGE)
         sol = sol.result.error_if(sol, sol.result != optx.RESULTS.successful)
     return sol
+
+
+@eqx.filter_jit
+def _minimise(fn, y0, args, solver, max_steps, throw, adjoint, has_aux, options, compress) -> optx.Solution:
+    """`minimise` as one compiled program. The compression is decided and its tensors
+    built while this is traced, so an eager call pays for them once per objective and
+    input shapes, and a compressed solve ends with the user's objective itself: its
+    value is the one reported, and a disagreement with the compressed value (which an
+    exact compression never gives) withdraws `successful`."""
+    compressed = None
+    if compress is not False and not has_aux:
+        compressed = _compressed.compress(fn, y0, args, tangent_dim(y0), force=compress is True)
+    if compressed is None:
+        return _solve(
+            optx.minimise, fn, solver, y0, args, options,
+            has_aux=has_aux, max_steps=max_steps, adjoint=adjoint, throw=throw,
+        )  # fmt: skip
+    compressed_fn, compressed_args = compressed
+    sol = optx.minimise(
+        compressed_fn, solver, y0, compressed_args, options, max_steps=max_steps, adjoint=adjoint, throw=False
+    )
+    value, agrees = _compressed.agreement(fn, args, sol.value, compressed_args, sol.stats["value"])
+    if throw:
+        sol = eqx.error_if(sol, jnp.logical_not(agrees), _DISAGREES_MESSAGE)
+    result = optx.RESULTS.where(agrees, sol.result, NOT_A_MINIMUM)
+    sol = eqx.tree_at(lambda s: (s.result, s.stats), sol, (result, {**sol.stats, "value": value}))
+    return _raise(sol, throw)
 
 
 @accepts_jaxlie  # jaxlie SO3/SE3 in y0: solved on mj points, returned as jaxlie
@@ -109,12 +147,7 @@ def minimise(
     adjoint = ImplicitAdjoint() if adjoint is None else adjoint
     check_solve_inputs(y0, adjoint, max_steps)
     _check_scalar_objective(fn, y0, args, has_aux)
-    if compress is not False and not has_aux:  # a polynomial fn: its exact tensors, computed once
-        fn, args = _compressed.compress(fn, y0, args, tangent_dim(y0), force=compress is True) or (fn, args)
-    return _solve(
-        optx.minimise, fn, solver, y0, args, options,
-        has_aux=has_aux, max_steps=max_steps, adjoint=adjoint, throw=throw,
-    )  # fmt: skip
+    return _minimise(fn, y0, args, solver, max_steps, throw, adjoint, has_aux, options, compress)
 
 
 class _Negated(eqx.Module):
