@@ -11,20 +11,34 @@ process, at start-up, before any JAX computation.
 
 **Errors** are one line on stderr and exit status 2 (an interrupt: 130), never a
 traceback: bad arguments, unreadable or inconsistent input (including an .npy header
-that declares more data than the file holds), an unwritable output. The output is
-written to a temporary file in its directory and renamed over OUT.npz only once it is
-complete and on disk, so a failed or interrupted write leaves the previous file.
-(An interrupt during `import jax` itself, which the package's `__init__` runs before
-this module, still ends with Python's own traceback.)
+that declares more data than the file holds), an unwritable output, or one that exists
+and is not a regular file (a device such as `/dev/full`, a FIFO: a rename would replace
+it). The output is written to a temporary file in its directory and renamed over
+OUT.npz only once it is complete and on disk (`_files.AtomicFile`, shared with
+`g2o.write`; a symbolic link is followed), so a failed or interrupted write leaves the
+previous file.
+
+**Interrupts.** `main` installs its own SIGINT handler, which records the signal
+before raising `KeyboardInterrupt`, and the rename checks that record: an interrupt
+that some code swallows (XLA's garbage-collection callback drops exceptions raised in
+it) still stops the rename, so that an interrupt at any moment of `main` leaves the
+previous OUT.npz. (An interrupt before `main` runs, during the `import jax` that the
+package's `__init__` does before this module is loaded, is Python's own: a traceback,
+or lost where a C extension's initialisation or that callback swallows it.)
+
+**Status.** On a terminal, each phase that can take long before the progress bar
+(reading the input, reducing it, compiling the solver, writing the output) prints a
+status line, completed with its time; in a file or a pipe only the summary is written.
+`--version` prints the package's version.
 """
 
 import argparse
+import contextlib
 import difflib
 import functools
 import math
 import os
 import sys
-import tempfile
 import time
 import zipfile
 from collections import Counter
@@ -33,7 +47,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import __version__
 from ._batch import batch_minimise
+from ._files import INTERRUPTS, AtomicFile
 from ._so3 import SO3
 from .objectives import WahbaData, wahba_cost, wahba_data, wahba_svd, wahba_uniqueness
 
@@ -47,6 +63,42 @@ _MAX_DEFLATE_RATIO = 1032
 
 class _InputError(Exception):
     """A problem with the user's input: reported in one line, without a traceback."""
+
+
+class _StatusLine:
+    """What the program is doing, on a terminal only (as the progress bar's redraw):
+    "manifold-jax: compiling the solver…", completed with its time when done, so
+    that loading and compiling a large file are not silent. Not written to a file or
+    a pipe, whose readers get the summary line."""
+
+    open = False  # a status line is on stderr, waiting for its time
+
+    @classmethod
+    def note(cls, text: str) -> None:
+        """Print a line of its own on stderr (a warning), after an open status line."""
+        if cls.open:
+            print(file=sys.stderr)
+            cls.open = False
+        print(text, file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _status(what: str):
+    INTERRUPTS.check()  # stop at the next phase after an interrupt that was swallowed
+    shown = sys.stderr.isatty()
+    if shown:
+        print(f"{_PROGRAM}: {what}…", end="", file=sys.stderr, flush=True)
+        _StatusLine.open = True
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        if shown:
+            seconds = f"{time.perf_counter() - start:.1f} s"
+            # After a warning in between, the line is written again, whole.
+            text = f" {seconds}" if _StatusLine.open else f"{_PROGRAM}: {what}: {seconds}"
+            print(text, file=sys.stderr, flush=True)
+            _StatusLine.open = False
 
 
 # -- solving ----------------------------------------------------------------------------
@@ -152,7 +204,8 @@ def _solve_wahba(
     num_chunks = -(-num_fits // chunk)
     as_device = lambda d: jax.tree.map(lambda x: jnp.asarray(x, dtype=dtype), d)
     start = time.perf_counter()
-    compiled, enumeration = _compiled_solve(chunk, jnp.dtype(dtype), max_steps, jax.config.read("jax_enable_x64"))
+    with _status("compiling the solver"):
+        compiled, enumeration = _compiled_solve(chunk, jnp.dtype(dtype), max_steps, jax.config.read("jax_enable_x64"))
     compile_seconds = time.perf_counter() - start
 
     fastest, outputs = np.inf, []
@@ -166,6 +219,7 @@ def _solve_wahba(
             short = chunk - len(piece.offset)
             if short:
                 piece = jax.tree.map(lambda a, b: np.concatenate([a, b]), piece, _padding_problem(short))
+            INTERRUPTS.check()
             solved = jax.device_get(compiled(as_device(piece)))
             outputs.append([x[: chunk - short] for x in solved])
             bar.update(index + 1, rows.stop, time.perf_counter() - start)
@@ -264,10 +318,9 @@ def _load_problems(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None
                 else f"'{name}'"
                 for name in unknown
             ]
-            print(
+            _StatusLine.note(
                 f"{_PROGRAM} fit-rotations: warning: ignoring array{'s' if len(unknown) > 1 else ''} "
-                f"{', '.join(hints)} of {path}; only u, v and weights are read",
-                file=sys.stderr,
+                f"{', '.join(hints)} of {path}; only u, v and weights are read"
             )
         arrays = {}
         for name in _KNOWN_ARRAYS:
@@ -304,63 +357,27 @@ def _load_problems(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None
     return u, v, weights
 
 
-class _AtomicOutput:
-    """OUT.npz written all at once or not at all: the arrays go to a temporary file
-    in the same directory (created at once, so that an unwritable output fails before
-    the solve), which is flushed, fsync'ed and renamed over `path` (`os.replace`, atomic
-    on POSIX), and the directory fsync'ed. Any failure or interrupt before the rename
-    removes the temporary file and leaves a previous OUT.npz untouched."""
+def _output(path: str) -> AtomicFile:
+    """OUT.npz written all at once or not at all (`AtomicFile`: a temporary file in
+    its directory, created now, so that an unwritable output fails before the solve;
+    one that is not a regular file is refused)."""
+    try:
+        return AtomicFile(path)
+    except ValueError as error:
+        raise _InputError(str(error)) from None
+    except OSError as error:
+        raise _InputError(f"cannot write {path} ({error.strerror or error})") from None
 
-    def __init__(self, path: str):
-        self.path = path
-        if os.path.isdir(path):
-            raise _InputError(f"cannot write {path}: it is a directory")
-        self.directory = os.path.dirname(os.path.abspath(path))
-        try:
-            self.fd, self.temporary = tempfile.mkstemp(
-                dir=self.directory, prefix=f".{os.path.basename(path)}.", suffix=".partial"
-            )
-        except OSError as error:
-            raise _InputError(f"cannot write {path} ({error.strerror or error})") from None
 
-    def __enter__(self) -> "_AtomicOutput":
-        return self
-
-    def write(self, arrays: dict) -> None:
-        try:
-            with os.fdopen(self.fd, "wb") as file:  # pyright: ignore[reportArgumentType, reportCallIssue]  # set by __init__
-                self.fd = None
-                _save(file, arrays)
-                file.flush()
-                os.fsync(file.fileno())
-            # mkstemp makes the file private (0600); give it what open() would have.
-            umask = os.umask(0)
-            os.umask(umask)
-            temporary = str(self.temporary)  # set by __init__
-            os.chmod(temporary, 0o666 & ~umask)
-            os.replace(temporary, self.path)
-        except OSError as error:
-            raise _InputError(f"cannot write {self.path} ({error.strerror or error}); it was left as it was") from None
-        self.temporary = None
-        try:
-            directory = os.open(self.directory, os.O_RDONLY)
-        except OSError:
-            return  # not every platform opens directories; the rename is done
-        try:
-            os.fsync(directory)
-        except OSError:
-            pass
-        finally:
-            os.close(directory)
-
-    def __exit__(self, *exception) -> None:
-        if self.fd is not None:
-            os.close(self.fd)
-        if self.temporary is not None:
-            try:
-                os.unlink(self.temporary)
-            except OSError:
-                pass
+def _commit(output: AtomicFile, path: str, arrays: dict) -> None:
+    """Fill the temporary file with the arrays and rename it over OUT.npz, unless an
+    interrupt was received, even one swallowed on the way."""
+    try:
+        output.commit(lambda file: _save(file, arrays), before_rename=INTERRUPTS.check)
+    except OSError as error:
+        raise _InputError(f"cannot write {path} ({error.strerror or error}); it was left as it was") from None
+    except ValueError as error:  # it became something other than a regular file meanwhile
+        raise _InputError(f"{error}; it was left as it was") from None
 
 
 def _save(file, arrays: dict) -> None:
@@ -396,13 +413,14 @@ def _fit_rotations(options) -> int:
         and os.path.samefile(options.input, options.output)
     ):
         raise _InputError(f"-o {options.output} is the input file itself; write the results to another file")
-    with _AtomicOutput(options.output) as output:
-        u, v, weights = _load_problems(options.input)
+    with _output(options.output) as output:
+        with _status(f"reading {options.input}"):
+            u, v, weights = _load_problems(options.input)
         num_fits, num_pairs = u.shape[:2]
         dtype = jnp.dtype(options.dtype)
         if num_fits:
             # NaN or inf rows stay NaN here and come back as "nonfinite" from the solver.
-            with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            with _status(f"reducing {num_fits} fits"), np.errstate(invalid="ignore", over="ignore", divide="ignore"):
                 try:
                     data = wahba_data(u, v, weights)
                 except ValueError as error:
@@ -448,7 +466,8 @@ def _fit_rotations(options) -> int:
             min_eigenvalue=min_eigenvalue,
             sensitivity=sensitivity,
         )
-        output.write(outputs)
+        with _status(f"writing {options.output}"):
+            _commit(output, options.output, outputs)
 
     seconds = time.perf_counter() - start
     per_fit = 1e6 * solved["solve_seconds"] / max(num_fits, 1)
@@ -574,6 +593,7 @@ def _parser() -> argparse.ArgumentParser:
         prog=_PROGRAM,
         description="Rotation fits on SO(3) by Newton's method in a chart (Taylor & Kriegman, 1994), in JAX.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     cache_help = (
         "do not use JAX's persistent compilation cache (default: on, in $MANIFOLD_JAX_COMPILE_CACHE or "
@@ -673,6 +693,18 @@ def _enable_compile_cache(options) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (argparse's own errors, and
     `--help`, exit through `SystemExit` with 2 and 0)."""
+    try:
+        with INTERRUPTS:
+            INTERRUPTS.check()  # one received, and swallowed, while the package was imported
+            return _run(argv)
+    except KeyboardInterrupt:
+        print(f"{_PROGRAM}: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        INTERRUPTS.received = False  # reported: the next call in this process starts afresh
+
+
+def _run(argv: list[str] | None) -> int:
     options = None
     try:
         options = _parser().parse_args(argv)
@@ -688,9 +720,6 @@ def main(argv: list[str] | None = None) -> int:
     except MemoryError:
         print(f"{_PROGRAM}: error: out of memory (try a smaller --chunk-size, or fewer rows)", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"{_PROGRAM}: interrupted", file=sys.stderr)
-        return 130
 
 
 if __name__ == "__main__":

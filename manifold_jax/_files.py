@@ -16,9 +16,19 @@ before the rename leaves the previous file as it was.
     it. Renaming over the link itself would silently turn it into a regular file.
 - The new file gets the permissions of the file it replaces, else those `open` gives
     a new file under the process's umask (`mkstemp`'s own are 0600).
+
+**Interrupts that are swallowed.** Ctrl-C raises `KeyboardInterrupt` wherever Python
+happens to be, and some code drops it: XLA's garbage-collection callback (an exception
+raised inside a `gc` callback is printed and discarded), a C extension's
+initialisation during `import jax` (it becomes an `ImportError`, or is lost). Inside
+`with INTERRUPTS:` the SIGINT handler records the signal before passing it on, and
+`INTERRUPTS.check` raises for a recorded one, swallowed or not: the command line
+checks it last before the rename, so that an interrupt never lets the output be
+replaced.
 """
 
 import os
+import signal
 import stat
 import tempfile
 from collections.abc import Callable
@@ -146,3 +156,49 @@ class AtomicFile:
             except OSError:
                 pass
             self.temporary = None
+
+
+class _Interrupts:
+    """The record of SIGINT (see the module): `with INTERRUPTS:` installs a handler that
+    sets `received` and then does what the previous handler did (Python's raises
+    `KeyboardInterrupt`); leaving the block restores the previous handler. Nested
+    blocks are fine; outside the main thread, where signals cannot be handled, the
+    block does nothing. `received` stays set until whoever reports it clears it."""
+
+    def __init__(self):
+        self.received = False
+        self._previous: list = []
+
+    def _handler(self, signum, frame) -> None:
+        self.received = True
+        # The handler ours replaced (None entries: blocks nested in ours installed nothing).
+        previous = next((p for p in reversed(self._previous) if p is not None), None)
+        if callable(previous):
+            previous(signum, frame)
+        elif previous != signal.SIG_IGN:
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> "_Interrupts":
+        current = signal.getsignal(signal.SIGINT)
+        if current == self._handler:
+            self._previous.append(None)  # already ours
+            return self
+        try:
+            signal.signal(signal.SIGINT, self._handler)
+            self._previous.append(current)
+        except ValueError:  # not the main thread
+            self._previous.append(None)
+        return self
+
+    def check(self) -> None:
+        """Raise `KeyboardInterrupt` if a SIGINT was received, even one swallowed since."""
+        if self.received:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exception) -> None:
+        previous = self._previous.pop()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+
+
+INTERRUPTS = _Interrupts()

@@ -24,3 +24,8 @@ os.environ.setdefault("MANIFOLD_JAX_COMPILE_CACHE", "off")
 settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
 settings.register_profile("explore", deadline=None, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def pytest_configure(config):
+    # Tests of whole processes (a real SIGINT at several moments): deselect with -m "not slow".
+    config.addinivalue_line("markers", "slow: a test that runs for more than about 10 s")

@@ -7,6 +7,7 @@ Hessians, finite differences, and direct evaluation of Σ w|u − R v|².
 """
 
 import errno
+import io
 import os
 import re
 import shutil
@@ -371,6 +372,51 @@ def test_console_script_and_help(capsys):
         pytest.skip("the manifold-jax console script is not installed in this environment")
     result = subprocess.run([script, "fit-rotations", "--help"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and "align_vectors" in result.stdout and "sensitivity" in result.stdout
+
+
+def test_version(capsys):
+    # The installed distribution's metadata is the oracle (what pip reports).
+    from importlib.metadata import PackageNotFoundError, version
+
+    status, stdout, _ = _main(capsys, "--version")
+    assert status == 0 and stdout == f"manifold-jax {mj.__version__}\n"
+    try:
+        assert mj.__version__ == version("manifold_jax")
+    except PackageNotFoundError:
+        pytest.skip("manifold_jax is not installed: no metadata to compare with")
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_status_lines_on_a_terminal(tmp_path, monkeypatch):
+    # On a terminal each slow phase before the progress bar says what it does, and
+    # then how long it took; a warning printed meanwhile gets a line of its own and
+    # the status line is written again whole. (Elsewhere, stderr has only the
+    # summary: the one-line checks of the tests above.)
+    u, v, weights = _problems(rows=12, points=5, seed=2)
+    np.savez(tmp_path / "in.npz", u=u, v=v, weights=weights, extra=u)
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    assert (
+        cli.main(["fit-rotations", str(tmp_path / "in.npz"), "-o", str(tmp_path / "out.npz"), *map(str, _CHUNK)]) == 0
+    )
+    lines = [line for line in terminal.getvalue().replace("\r", "\n").splitlines() if line and line[0] != "["]
+    seconds = r"\d+\.\d s"
+    expected = [
+        r"manifold-jax: reading .*in\.npz…",
+        r"manifold-jax fit-rotations: warning: ignoring array 'extra' of .*in\.npz; only u, v and weights are read",
+        rf"manifold-jax: reading .*in\.npz: {seconds}",
+        rf"manifold-jax: reducing 12 fits… {seconds}",
+        rf"manifold-jax: compiling the solver… {seconds}",
+        rf"manifold-jax: writing .*out\.npz… {seconds}",
+    ]
+    assert len(lines) == len(expected), lines
+    for line, pattern in zip(lines, expected):
+        assert re.fullmatch(pattern, line), (line, pattern)
+    assert len(np.load(tmp_path / "out.npz").files) == 9
 
 
 # -- the weights of `wahba_data`, and `wahba_uniqueness` ------------------------------------
