@@ -158,12 +158,7 @@ def _text(text: str, line: int, comment: bool) -> None:
 def _numbers(rows: list[list[str]], lines: list[int], names: Sequence[str]) -> np.ndarray:
     """The rows of number fields as a float64 array (n, len(names)), converted in bulk;
     the first field that is not a finite number is named with its line. (NumPy, as
-    Python, would read '1_0' as 10: underscores are refused first.)"""
-    if any("_" in token for row in rows for token in row):
-        for row, line in zip(rows, lines):
-            for token, name in zip(row, names):
-                if "_" in token:
-                    raise _Error(line, f"expected a number for {name}, got {token!r}")
+    Python, would read '1_0' as 10: `_parse` refuses underscores first.)"""
     try:
         values = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
     except ValueError:
@@ -259,6 +254,10 @@ def _parse(path: str, unknown: str):
             expected = 1 + spec.vertices + len(spec.names)
             if len(tokens) != expected:
                 raise _Error(number, f"expected {expected} fields for {tag} ({spec.layout}), got {len(tokens)}")
+            if text.count("_") != tag.count("_"):
+                k, token = next((k, token) for k, token in enumerate(tokens[1:]) if "_" in token)
+                if k >= spec.vertices:  # an id's own check names it below
+                    raise _Error(number, f"expected a number for {spec.names[k - spec.vertices]}, got {token!r}")
             lines = by_tag[tag]
             if spec.vertices == 1:
                 vertex = _id(tokens[1], number, "the vertex")
