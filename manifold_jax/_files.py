@@ -32,7 +32,7 @@ import signal
 import stat
 import tempfile
 from collections.abc import Callable
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 _KINDS = (
     (stat.S_ISDIR, "a directory"),
@@ -110,7 +110,7 @@ class AtomicFile:
     def __enter__(self) -> "AtomicFile":
         return self
 
-    def commit(self, fill: Callable[[BinaryIO], None], *, before_rename: Callable[[], None] | None = None) -> None:
+    def commit(self, fill: Callable[[BinaryIO], Any], *, before_rename: Callable[[], None] | None = None) -> None:
         """Write the contents with `fill(file)` (a binary file), put them on disk and
         rename them over the output.
 

@@ -88,7 +88,7 @@ _SWAP = np.array([3, 4, 5, 0, 1, 2])
 
 class _Tag(NamedTuple):
     vertices: int  # how many vertex ids follow the tag: 1 for a vertex, 2 for an edge
-    names: list[str]  # the number fields after the ids
+    names: Sequence[str]  # the number fields after the ids
     euler: bool  # roll pitch yaw (TORO) rather than a quaternion
     layout: str
 
