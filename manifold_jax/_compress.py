@@ -615,13 +615,14 @@ def _sep_concatenate(values: list, eqn, data: _Data) -> _Sep:
     return _merge(terms, shape, eqn.outvars[0].aval.dtype)
 
 
-def _sep_scale(value: _Sep, factor, data: _Data, divide: bool = False) -> _Sep:
-    """value · factor (or / factor), factor data."""
+def _sep_scale(value: _Sep, factor, shape: tuple, data: _Data, divide: bool = False) -> _Sep:
+    """value · factor (or / factor), factor data, of the result's `shape` (either may be
+    broadcast along its axes of length 1)."""
     factor = jnp.asarray(factor)
     if factor.size == 1:
         factor = jnp.reshape(factor, ())
         scale = (lambda t: t / factor) if divide else (lambda t: t * factor)
-        return _Sep([({k: scale(t) for k, t in c.items()}, d) for c, d in value.terms], value.shape, value.dtype)
+        return _Sep([({k: scale(t) for k, t in c.items()}, d) for c, d in value.terms], shape, value.dtype)
     terms = []
     for c, d in value.terms:
         if divide:
@@ -632,7 +633,7 @@ def _sep_scale(value: _Sep, factor, data: _Data, divide: bool = False) -> _Sep:
         else:
             d = data.mul(d, factor)
         terms.append((c, d))
-    return _merge(terms, value.shape, value.dtype)
+    return _merge(terms, shape, value.dtype)
 
 
 def _sep_add(values: list, signs: tuple, eqn) -> _Sep:
@@ -917,9 +918,9 @@ def _separable(eqn, values: list, m: int, data: _Data) -> list | None:
             a, b = (_as_sep(v, aval) for v in values)
             return [_sep_multiply(a, b, aval, m, data)] if _small(a) and _small(b) else None
         sep, factor = (values[0], values[1]) if x[0] else (values[1], values[0])
-        return [_sep_scale(sep, factor, data)]
+        return [_sep_scale(sep, factor, tuple(aval.shape), data)]
     if name == "div" and x[0] and not x[1]:
-        return [_sep_scale(first, values[1], data, divide=True)]
+        return [_sep_scale(first, values[1], tuple(aval.shape), data, divide=True)]
     if name in ("integer_pow", "square"):
         exponent = 2 if name == "square" else eqn.params["y"]
         if exponent not in (2, 3, 4) or not _small(first):
