@@ -130,14 +130,16 @@ class PoseGraph(eqx.Module):
 
     - `i`, `j`: integer arrays of shape (m,), vertex indices in 0..num_nodes − 1, i ≠ j.
     - `measurements`: an `SE3` of batch shape (m,).
-    - `information`: shape (m, 6, 6), symmetric positive definite, in the order of the
+    - `information`: shape (m, 6, 6), symmetric positive semidefinite (a zero matrix
+        is an edge that counts for nothing, e.g. padding for sharding), in the order of the
         error's tangent (ω, ρ): rotation first, then translation, as GTSAM's Pose3
         (g2o files store (translation, rotation): `mj.g2o.read` permutes). Default
         the identity.
     - `num_nodes`: K (a static int); default max(i, j) + 1.
 
-    Concrete inputs are checked (shapes, indices, self-loops, symmetry of the
-    information matrices) with a `ValueError`.
+    Concrete inputs are checked (shapes, indices, self-loops, symmetry and no negative
+    eigenvalue of the information matrices) with a `ValueError`; traced ones (under
+    jit or vmap) are not.
     """
 
     i: Int[Array, " m"]
@@ -159,6 +161,15 @@ class PoseGraph(eqx.Module):
             asym = np.abs(x - np.swapaxes(x, -1, -2)).max(initial=0.0)
             if asym > 1e3 * np.finfo(x.dtype).eps * max(np.abs(x).max(initial=0.0), 1.0):
                 raise ValueError("PoseGraph: `information` matrices must be symmetric.")
+            # Each matrix against its own size: rounding of a semidefinite one stays above this.
+            lowest = np.linalg.eigvalsh(x).min(axis=-1, initial=np.inf) if x.size else np.zeros(0)
+            size = np.abs(x).max(axis=(-1, -2), initial=0.0)
+            bad = np.flatnonzero(lowest < -1e3 * np.finfo(x.dtype).eps * size)
+            if bad.size:
+                raise ValueError(
+                    f"PoseGraph: `information` matrices must be positive semidefinite; edge {int(bad[0])} "
+                    f"has the eigenvalue {lowest[bad[0]]:.3g} (a negative one makes the cost unbounded below)."
+                )
         self.information = info
 
 

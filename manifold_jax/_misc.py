@@ -41,6 +41,8 @@ def scaled_norm(x: Float[Array, "*batch n"], axis: int = -1) -> Float[Array, "*b
     they are squared, so that gradients on the scale of 1e200 (or 1e-200) neither
     overflow nor underflow."""
     largest = usable_scale(jax.lax.stop_gradient(jnp.max(jnp.abs(x), axis=axis, keepdims=True, initial=0.0)))
+    # At most 1/tiny, as in `scaled`: a larger divisor's reciprocal is flushed to zero.
+    largest = jnp.minimum(largest, 1 / jnp.finfo(largest.dtype).tiny)
     return safe_norm(x / largest, axis) * jnp.squeeze(largest, axis)
 
 
@@ -72,7 +74,13 @@ def tree_where(pred, on_true: PyTree, on_false: PyTree) -> PyTree:
 
 
 def floating(x: ArrayLike, dtype=None) -> Array:
-    """`x` as a JAX array of a floating dtype (integers become JAX's default float)."""
+    """`x` as a JAX array of a floating dtype (integers become JAX's default float).
+
+    An explicit `dtype` that is not floating is refused with a `ValueError`: every
+    `dtype=` parameter of the constructors (`identity`, `random`, `covering`, ...) comes
+    here, and points of integers would silently be JAX's default float instead."""
+    if dtype is not None and not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"dtype must be a floating dtype (float32 or float64); got {np.dtype(dtype).name}.")
     x = jnp.asarray(x, dtype=dtype)
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
@@ -92,16 +100,21 @@ def refuse_nonfinite(name: str, what: str, x: Array) -> Array:
 
 
 def scaled(x: Array, axis: int | tuple[int, ...] = -1) -> tuple[Array, Array]:
-    """`x` divided by its largest |entry| over `axis`, and that scale (kept dims).
+    """`x` divided by its largest |entry| over `axis` (at most 1/tiny of its dtype),
+    and that divisor, the scale (kept dims).
 
-    The quotient has entries in [−1, 1] and one of them ±1, so sums of squares of it
-    neither overflow nor underflow: normalising it is exact for any finite nonzero
-    magnitude (a float32 vector of size 1e20 or 1e-20, a float64 one of 1e200).
-    All-zero rows stay zero (scale 0, divided by 1). The scale carries no derivative:
-    everything normalised afterwards is invariant to it, so its derivative is exactly
-    that of the unscaled formula.
+    The quotient has entries in [−4, 4] and one of them of magnitude at least 1, so
+    sums of squares of it neither overflow nor underflow: normalising it is exact for
+    any finite nonzero magnitude, up to the largest float (a float32 vector of size
+    1e38 or 1e-30, a float64 one of 1e308). All-zero rows stay zero (scale 0, divided
+    by 1). The scale carries no derivative: everything normalised afterwards is
+    invariant to it, so its derivative is exactly that of the unscaled formula.
     """
     scale = jax.lax.stop_gradient(jnp.max(jnp.abs(x), axis=axis, keepdims=True))
+    # At most 1/tiny (2¹⁰²² in float64): XLA divides by multiplying with the reciprocal
+    # and flushes subnormals to zero, so a larger divisor would turn x into zeros. The
+    # quotient then has entries up to 4 in magnitude, whose squares are as safe.
+    scale = jnp.minimum(scale, 1 / jnp.finfo(x.dtype).tiny)
     return x / jnp.where(scale > 0, scale, 1), scale
 
 

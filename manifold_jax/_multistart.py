@@ -33,6 +33,7 @@ from jaxtyping import PyTree
 
 from ._batch import CPU_CHUNK, chunk_layout, join_solution, pad_with_last, solve_in_chunks, split_solution
 from ._interop import accepts_jaxlie
+from ._manifold import is_point, point_leaves
 from ._minimise import maximise as _maximise, minimise as _minimise
 
 
@@ -44,6 +45,35 @@ def _leading_size(tree: PyTree, name: str) -> int:
         raise ValueError(f"multistart: every array in {name} needs the same leading axis; got shapes {shapes}.")
     (size,) = sizes
     return cast(int, size)  # not None: refused above
+
+
+def _num_starts(starts: PyTree) -> int:
+    """K of `starts`, refusing (one line) a start that is not a batch: a point of
+    batch shape () or a list of unbatched points, which would otherwise be split along
+    the quaternion's (or the vector's) own axis."""
+    for leaf in point_leaves(starts):
+        if is_point(leaf) and not leaf.batch_shape:
+            raise ValueError(
+                f"multistart: starts must be K starting points stacked along a leading axis (batch shape "
+                f"(K,), e.g. mj.SO3.covering(K)); got a point of batch shape () (an mj.{type(leaf).__name__}). "
+                "Stack single starts with jax.tree.map(lambda *x: jnp.stack(x), *starts)."
+            )
+    return _leading_size(starts, "starts")
+
+
+def _check_one_problem(fn: Callable, start: PyTree, problem_args: PyTree) -> None:
+    """With `batched=True`: `fn` traced once on a start and the first problem's args
+    (every array of args without its leading axis), so that args which are one problem,
+    not a batch of them, are refused with one line instead of an error deep in `fn`."""
+    try:
+        eqx.filter_eval_shape(fn, start, problem_args)
+    except Exception as error:
+        shapes = sorted({str(jnp.shape(leaf)) for leaf in jax.tree.leaves(eqx.filter(problem_args, eqx.is_array))})
+        raise ValueError(
+            "multistart: with batched=True every array in args needs a leading axis of B problems, and fn "
+            f"is called with one problem's args (here of shapes {shapes}); fn failed on them with "
+            f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
+        ) from error
 
 
 def _chunked(solve: Callable, batch: PyTree, chunk_size: int | None) -> PyTree:
@@ -159,7 +189,7 @@ def multistart(
     >>> sol.value, sol.stats["starts_at_best"]
     ```
     """
-    size = _leading_size(starts, "starts")
+    size = _num_starts(starts)
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"multistart: chunk_size must be a positive integer or None; got {chunk_size!r}.")
     entry = _maximise if maximise else _minimise
@@ -180,6 +210,8 @@ def multistart(
     if not batched:
         return one_problem(args, chunk_size)
     _leading_size(args, "args (batched=True)")
+    first = lambda tree: jax.tree.map(lambda x: x[0] if eqx.is_array(x) else x, tree)  # noqa: E731
+    _check_one_problem(fn, first(starts), first(args))
     if chunk_size is None and jax.default_backend() == "cpu":
         chunk_size = CPU_CHUNK
     problems_per_chunk = None if chunk_size is None else max(1, chunk_size // size)

@@ -5,6 +5,7 @@ from typing import ClassVar, cast
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from . import _quaternion as quaternion
@@ -75,8 +76,11 @@ class SO3(AbstractManifold):
         Any finite nonzero magnitude is accepted (the quaternion is scaled by its
         largest entry before it is normalised, see `scaled`). Refuses (raising, also
         under jit) a quaternion that is zero or not finite, and, at trace time, one
-        whose last axis is not 4.
+        whose last axis is not 4, or a `scalar_first` that is not a bool (a string such
+        as "no" would otherwise read as True).
         """
+        if not isinstance(scalar_first, (bool, np.bool_)):
+            raise ValueError(f"SO3.from_quaternion: scalar_first must be True or False; got {scalar_first!r}.")
         wxyz = floating(wxyz) if scalar_first else jnp.roll(floating(wxyz), 1, axis=-1)
         check_last_axes("SO3.from_quaternion: wxyz", wxyz, (4,))
         wxyz = refuse_nonfinite("SO3.from_quaternion", "wxyz", wxyz)

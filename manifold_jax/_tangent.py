@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, PyTree
 
+from ._interop import like, to_points
 from ._manifold import (
     is_point,
     leaf_tangent_shape,
@@ -78,11 +79,18 @@ def zero_tangent(params: PyTree) -> PyTree:
     This is the structure optax works on: pass it to `tx.init` and as the `params` of
     `tx.update`.
 
+    A jaxlie `SO3` or `SE3` leaf is this library's point of the same rotation or
+    motion (`_interop.py`): a tangent of shape (..., 3) or (..., 6) in this library's
+    chart, not its stored `wxyz` (whose zero array would let optax step in the
+    ambient R⁴, off the rotations). `tangent_grad` and `apply_updates` take jaxlie
+    leaves the same way.
+
     ```python
     >>> mj.zero_tangent((mj.SO3.identity(), jnp.zeros(2)))
     (Array([0., 0., 0.]), Array([0., 0.]))
     ```
     """
+    params = to_points(params)
     return _structured(params, jnp.zeros((tangent_dim(params),), tangent_dtype(params)))
 
 
@@ -103,14 +111,16 @@ def tangent_grad(fn: Callable[..., Any], has_aux: bool = False) -> Callable[...,
     """
 
     def grad_fn(params, *args, **kwargs):
+        # jaxlie leaves: differentiated on this library's points, handed to fn as jaxlie.
+        points = to_points(params)
         # The second-order retraction has the same first derivative at 0, without
         # trigonometry (see `_chart.pullback`).
-        pulled = lambda omega: fn(retract_second_order(params, omega), *args, **kwargs)
-        out = jax.grad(pulled, has_aux=has_aux)(jnp.zeros((tangent_dim(params),), tangent_dtype(params)))
+        pulled = lambda omega: fn(like(retract_second_order(points, omega), params), *args, **kwargs)
+        out = jax.grad(pulled, has_aux=has_aux)(jnp.zeros((tangent_dim(points),), tangent_dtype(points)))
         if has_aux:
             grad, aux = out
-            return _structured(params, grad), aux
-        return _structured(params, out)
+            return _structured(points, grad), aux
+        return _structured(points, out)
 
     return grad_fn
 
@@ -119,6 +129,8 @@ def apply_updates(params: PyTree, updates: PyTree) -> PyTree:
     """`params` moved by `updates` (a tangent vector in the structure of
     `zero_tangent(params)`, e.g. from optax's `tx.update`): each point is retracted,
     R·exp(J(ω)) for an `SO3`, and each array has its update added. The manifold
-    counterpart of `optax.apply_updates`; each leaf keeps its dtype.
+    counterpart of `optax.apply_updates`; each leaf keeps its dtype (and a jaxlie leaf
+    its class).
     """
-    return retract(params, _flat(params, updates))
+    points = to_points(params)
+    return like(retract(points, _flat(points, updates)), params)

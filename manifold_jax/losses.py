@@ -17,6 +17,10 @@ m blocks of size k); a leaf of shape (m,) is m blocks of size 1, a scalar one bl
 | `GemanMcClure(a)` | a² s / (a² + s) |
 | `TruncatedQuadratic(threshold)` | min(s, threshold²) |
 
+Every scale must be a finite positive number whose square is a normal float (as scipy
+refuses `f_scale ≤ 0`): a concrete one is checked when the loss is built, with a
+one-line `ValueError` (see `check_scale`); a traced one is taken as it is.
+
 Huber and Cauchy are Ceres' `HuberLoss(a)` and `CauchyLoss(a)`. Geman–McClure and the
 truncated quadratic (truncated least squares) are as in Yang, Antonante, Tzoumas and
 Carlone, *Graduated Non-Convexity for Robust Spatial Perception: From Non-Minimal
@@ -30,9 +34,36 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, Float, PyTree, Scalar
 
 from ._misc import masked_sqrt
+
+
+def check_scale(loss: str, name: str, value) -> None:
+    """Refuse a concrete scale parameter that is not a finite positive number whose
+    square is a normal float of its dtype (a Python number's is float64).
+
+    The losses compute with the square: a scale whose square underflows to 0 or
+    overflows to inf (|a| below about 1e-154 or above 1e154 in float64, 1e-19 and 1e19
+    in float32) would make every residual an outlier, or none, and a solve on it would
+    still report success. A traced scale (under jit, vmap or grad, as the stages of
+    graduated non-convexity make) is not checked: its value is not known.
+    """
+    if isinstance(value, Tracer):
+        return
+    x = np.asarray(value)
+    if x.dtype == bool or not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
+        raise ValueError(f"{loss}: {name} must be a positive number; got {value!r}.")
+    finfo = np.finfo(x.dtype if np.issubdtype(x.dtype, np.floating) else np.float64)
+    # np.float64 bounds for integers and Python floats; √tiny and √max of the dtype.
+    low, high = np.sqrt(finfo.tiny), np.sqrt(finfo.max)
+    if not np.all((x >= low) & (x <= high)):  # also refuses NaN
+        raise ValueError(
+            f"{loss}: {name} must be finite and positive, with a square representable in {finfo.dtype} "
+            f"(between {low:.1e} and {high:.1e}); got {value!r}."
+        )
 
 
 class AbstractLoss(eqx.Module):
@@ -66,6 +97,9 @@ class Huber(AbstractLoss):
 
     a: Float[Array, ""] | float
 
+    def __check_init__(self):
+        check_scale("Huber", "a", self.a)
+
     def value(self, s):
         far = s > self.a**2
         return jnp.where(far, 2 * self.a * masked_sqrt(s, far) - self.a**2, s)
@@ -87,6 +121,9 @@ class Cauchy(AbstractLoss):
     """
 
     a: Float[Array, ""] | float
+
+    def __check_init__(self):
+        check_scale("Cauchy", "a", self.a)
 
     def value(self, s):
         return self.a**2 * jnp.log1p(s / self.a**2)
@@ -110,14 +147,19 @@ class GemanMcClure(AbstractLoss):
 
     a: Float[Array, ""] | float
 
+    def __check_init__(self):
+        check_scale("GemanMcClure", "a", self.a)
+
+    # Written with ratios of at most 1 (not a²s and a⁴), which stay finite for every
+    # accepted scale.
     def value(self, s):
-        return self.a**2 * s / (self.a**2 + s)
+        return self.a**2 * (s / (self.a**2 + s))
 
     def first_derivative(self, s):
         return (self.a**2 / (self.a**2 + s)) ** 2
 
     def second_derivative(self, s):
-        return -2 * self.a**4 / (self.a**2 + s) ** 3
+        return -2 * (self.a**2 / (self.a**2 + s)) ** 2 / (self.a**2 + s)
 
 
 class TruncatedQuadratic(AbstractLoss):
@@ -130,6 +172,9 @@ class TruncatedQuadratic(AbstractLoss):
     """
 
     threshold: Float[Array, ""] | float
+
+    def __check_init__(self):
+        check_scale("TruncatedQuadratic", "threshold", self.threshold)
 
     def value(self, s):
         return jnp.minimum(s, self.threshold**2)
