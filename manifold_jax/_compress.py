@@ -49,10 +49,23 @@ of them (the rounding problem of the expanded Wahba cost, see `objectives.py`).
 Expanding at the start point makes T₀ = f(y0) exact and keeps the cancellation to
 the size of the change of f over the solve.
 
-**When it is used.** Only where it is cheaper (`_worth_it`): the cost of computing
-the tensors, counted from the interpreter's operations, must be below an estimate of
-a few plain Newton steps (each a forward-over-reverse pass over the objective). Small
-objectives (a three-point Wahba) are left alone.
+**When it is used, and what it costs to decide.** `decide` runs before anything is
+built: a point whose dimension m already makes a quadratic's tensor exceed
+`_MAX_TENSOR` (a pose graph) is refused from its shapes; otherwise the interpretation
+runs under `jax.eval_shape` (no array is allocated) and counts the work of the
+polynomial arithmetic from shapes (`_Counter`), which must stay below `_MAX_WORK` and
+below an estimate of a few plain Newton steps (`_worth_it`). The decision is cached
+per objective and input shapes, and made automatically only in double precision.
+The tensors are then built inside the compiled solve (`mj.minimise` is jitted), and
+the solve ends with the user's objective at its solution (`agreement`): that is the
+value reported, and a disagreement withdraws `successful`. An exception of the
+interpreter other than `NotPolynomial` warns once and solves the objective as written.
+
+**Which primitives.** A rule is listed only where it holds for every parameter of
+the primitive: a fill-mode gather is affine (its fill value enters degree 0 only);
+rounding (`reduce_precision`) is not linear and is refused; a function with a
+custom derivative rule (`custom_jvp`, `custom_vjp`) is refused, since its polynomial
+would differentiate the body instead of the user's rule.
 """
 
 import functools as ft

@@ -121,9 +121,12 @@ def minimise(
     - `compress`: solve an exact fixed-size form of `fn` when `fn` is a polynomial of
         degree ≤ 4 in the point's leaves (a sum of squared distances of rotated points,
         say), so that each step costs the same for 20 points or 2000. `None`
-        (default): when the static analysis of the traced `fn` finds it exact and
-        estimates it cheaper; `True`: whenever it is exact; `False`: never. Same
-        solutions and exact derivatives either way (`manifold_jax/_compress.py`).
+        (default): in float64, when the static analysis of the traced `fn` finds it
+        exact and estimates it cheaper (decided from shapes, once per objective and
+        input shapes; a large point such as a pose graph is never analysed); `True`:
+        whenever it is exact, float32 included; `False`: never. Same solutions and
+        exact derivatives either way, and `stats["value"]` is always `fn`'s own
+        (`manifold_jax/_compress.py`).
 
     **Returns:**
 
