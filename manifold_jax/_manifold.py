@@ -7,12 +7,14 @@ solver changes.
 """
 
 import abc
+import dataclasses
 import math
 from typing import Self
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, PyTree
 
 
@@ -25,9 +27,14 @@ class AbstractManifold(eqx.Module):
     Subclasses implement `batch_shape`, `retract`, `local`, `retract_second_order`
     (a cheaper map for the chart derivatives at 0; `return self.retract(tangent)` when
     there is none) and `step_limit` (where their chart stops being trustworthy;
-    `return jnp.ones((), tangent.dtype)` when it never does). Every method is abstract,
-    and every concrete manifold final (equinox's abstract-or-final rule), so that no
-    default is silently inherited where a manifold needed its own.
+    `return jnp.ones((), tangent.dtype)` when it never does). Every method of the
+    chart is abstract, and every concrete manifold final (equinox's abstract-or-final
+    rule), so that no default is silently inherited where a manifold needed its own.
+
+    What does not depend on the manifold is given here, generic over the point's arrays
+    (each with the batch axes first): a batch indexes, slices and iterates as scipy's
+    `Rotation` does (`r[i]`, `r[2:5]`, `len(r)`), and prints its batch shape (a
+    single concrete point prints its arrays).
     """
 
     tangent_dim: eqx.AbstractClassVar[int]
@@ -59,6 +66,67 @@ class AbstractManifold(eqx.Module):
         """The largest t ≤ 1 such that `retract(t · tangent)` stays where the chart is
         one-to-one and the solvers' quadratic models can be trusted (1 everywhere for
         a chart that is one-to-one on the whole tangent space)."""
+
+    # -- a batch as a sequence, as scipy's `Rotation` ---------------------------------
+    # Generic over the point's arrays, each of which has the batch axes first (then its
+    # own axes: 4 for a quaternion, 3 for a translation, none for a line's offsets).
+
+    def __len__(self) -> int:
+        """The size of the first batch axis; a single point (batch shape ()) has none."""
+        if not self.batch_shape:
+            raise TypeError(f"a single {type(self).__name__} (batch shape ()) has no len().")
+        return self.batch_shape[0]
+
+    def __getitem__(self, index) -> Self:
+        """The points at `index` of the batch axes, as NumPy indexes an array of shape
+        `batch_shape` (an int, a slice, an integer or boolean array, a tuple of them,
+        `...`); the points' own axes are never indexed. Traceable (a traced index is a
+        gather). A Python int out of range raises `IndexError`, as in scipy."""
+        batch = self.batch_shape
+        if not batch:
+            raise TypeError(f"a single {type(self).__name__} (batch shape ()) cannot be indexed.")
+        key = index if isinstance(index, tuple) else (index,)
+        if not any(i is None or i is Ellipsis for i in key):  # else positions are not axes
+            for k, (i, size) in enumerate(zip(key, batch)):
+                if isinstance(i, (int, np.integer)) and not isinstance(i, bool) and not -size <= i < size:
+                    raise IndexError(f"index {i} is out of range for batch axis {k} of size {size}.")
+
+        def take(leaf):
+            if not eqx.is_array(leaf):
+                return leaf
+            if leaf.shape[: len(batch)] != batch:
+                raise ValueError(
+                    f"{type(self).__name__}: an array of shape {leaf.shape} has not the batch axes {batch}."
+                )
+            own = leaf.shape[len(batch) :]
+            # The point's own axes flattened in front, so that `...` and new axes in the
+            # index see only the batch axes.
+            flat = jnp.moveaxis(leaf.reshape(batch + (math.prod(own),)), -1, 0)[(slice(None), *key)]
+            return jnp.moveaxis(flat, 0, -1).reshape(flat.shape[1:] + own)
+
+        return jax.tree.map(take, self)
+
+    def __iter__(self):
+        """The points along the first batch axis (JAX clamps an index out of range, so
+        iteration cannot end on an `IndexError` as Python's default would need)."""
+        return (self[k] for k in range(len(self)))
+
+    def __repr__(self) -> str:
+        """`Name(batch_shape=(…), dtype=…)` for a batch or a traced point, and the
+        point's fields, printed as arrays, for a single concrete one."""
+        leaves = jax.tree.leaves(self)
+        dtype = jnp.result_type(*leaves).name if leaves else "none"
+        if self.batch_shape or any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+            return f"{type(self).__name__}(batch_shape={self.batch_shape}, dtype={dtype})"
+        fields = [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)]
+        return f"{type(self).__name__}(" + ", ".join(f"{name}={_short(value)}" for name, value in fields) + ")"
+
+
+def _short(value) -> str:
+    """An array on one line (NumPy's printing, 6 significant digits); other values as repr."""
+    if eqx.is_array(value):
+        return np.array2string(np.asarray(value), precision=6, separator=", ", max_line_width=10**6)
+    return repr(value)
 
 
 def is_point(x) -> bool:

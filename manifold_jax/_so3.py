@@ -1,5 +1,6 @@
 """SO(3) as unit quaternions, with the chart R(ω) = R0·exp(J(ω)) of eq. 2."""
 
+import math
 from typing import ClassVar, cast
 
 import equinox as eqx
@@ -185,6 +186,65 @@ class SO3(AbstractManifold):
 
         return from_point(self)
 
+    def mean(self, weights: Float[ArrayLike, "*batch"] | None = None) -> "SO3":
+        """The chordal L2 mean of a batch of rotations, as scipy's `Rotation.mean`: the
+        rotation R minimising Σᵢ wᵢ |R − Rᵢ|²_F (the projected arithmetic mean).
+
+        It is q, the eigenvector of the largest eigenvalue of Σᵢ wᵢ qᵢqᵢᵀ (Markley,
+        Cheng, Crassidis and Oshman, *Averaging Quaternions*, 2007): closed form, and
+        blind to the sign of each qᵢ (q and −q are one rotation). The mean is over every
+        batch axis; use `jax.vmap` for means along one of several. It is not the
+        geodesic (Karcher) mean, which minimises Σ wᵢ θᵢ² (θᵢ the angle from R to Rᵢ):
+        that is an `mj.minimise` of that cost, for which this mean is a good start.
+
+        **Arguments:**
+
+        - `weights`: non-negative, of shape `batch_shape` (default all ones). Concrete
+            weights that are negative, not finite or all zero are refused with a
+            `ValueError`; traced ones (under jit or vmap) give a NaN mean instead.
+
+        **Returns:** an `SO3` of batch shape (). `SO3.mean(rotations)` and
+        `rotations.mean()` are the same call; traceable under jit, vmap and grad
+        (the derivative exists where the largest eigenvalue is simple).
+
+        ```python
+        >>> r = mj.SO3.exp(jnp.array([[0.1, 0.0, 0.0], [-0.1, 0.0, 0.0]]))
+        >>> r.mean().log()   # ≈ [0, 0, 0]
+        ```
+        """
+        if not self.batch_shape or math.prod(self.batch_shape) == 0:
+            raise ValueError(f"SO3.mean needs a non-empty batch of rotations; got batch shape {self.batch_shape}.")
+        dtype = self.wxyz.dtype
+        if weights is None:
+            w = jnp.ones(self.batch_shape, dtype)
+        else:
+            w = jnp.asarray(weights).astype(dtype)
+            if w.shape != self.batch_shape:
+                raise ValueError(f"SO3.mean: weights must have shape {self.batch_shape} (the batch); got {w.shape}.")
+            if not isinstance(w, jax.core.Tracer):
+                x = np.asarray(w)
+                if not (np.all(np.isfinite(x)) and np.all(x >= 0) and x.sum() > 0):
+                    raise ValueError("SO3.mean: weights must be finite and non-negative, and not all zero.")
+        q = self.wxyz.reshape(-1, 4)
+        w = w.reshape(-1)
+        # Each qᵢ is a unit vector, so the matrix has entries of at most Σ wᵢ: divided by
+        # it (a positive factor changes no eigenvector), nothing overflows.
+        total = jnp.sum(w)
+        matrix = jnp.einsum("n,ni,nj->ij", w / jnp.where(total > 0, total, 1), q, q)
+        top = _top_eigenvector(matrix)
+        bad = ~(jnp.all(w >= 0) & (total > 0) & jnp.all(jnp.isfinite(w)))
+        top = jnp.where(bad, jnp.nan, jnp.where(top[0] < 0, -top, top))
+        return SO3(quaternion.normalise(top))
+
+    def __repr__(self) -> str:
+        """As every point's (batch shape and dtype for a batch), and for a single
+        concrete rotation its `wxyz` and its angle in radians and degrees."""
+        text = super().__repr__()
+        if self.batch_shape or isinstance(self.wxyz, jax.core.Tracer):
+            return text
+        angle = float(jnp.linalg.norm(quaternion.log(self.wxyz)))
+        return f"{text[:-1]}, angle={angle:.6g} rad = {np.degrees(angle):.6g}°)"
+
     # -- the group ------------------------------------------------------------------
 
     @property
@@ -234,6 +294,25 @@ class SO3(AbstractManifold):
 
     def step_limit(self, tangent: Float[Array, "*batch 3"]) -> Float[Array, ""]:
         return rotation_step_limit(tangent, self.max_step)
+
+
+@jax.custom_jvp
+def _top_eigenvector(matrix: Float[Array, "n n"]) -> Float[Array, " n"]:
+    """The unit eigenvector of a symmetric matrix's largest eigenvalue."""
+    return jnp.linalg.eigh(matrix)[1][:, -1]
+
+
+@_top_eigenvector.defjvp
+def _top_eigenvector_jvp(primals, tangents):
+    # First-order perturbation theory, with only the gaps to the largest eigenvalue:
+    # eigh's own derivative divides by every gap, and the other eigenvalues of
+    # Σ w q qᵀ are often equal (rotations about one axis), which gives NaN.
+    (matrix,), (dmatrix,) = primals, tangents
+    values, vectors = jnp.linalg.eigh(matrix)
+    top, others = vectors[:, -1], vectors[:, :-1]
+    gaps = values[-1] - values[:-1]
+    coefficients = jnp.where(gaps > 0, (others.T @ dmatrix @ top) / jnp.where(gaps > 0, gaps, 1), 0)
+    return top, others @ coefficients
 
 
 def rotation_step_limit(rotation_tangent: Float[Array, "*batch k"], max_step: float) -> Float[Array, ""]:
