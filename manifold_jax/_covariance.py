@@ -1,10 +1,13 @@
 """The uncertainty of a solution: the inverse chart Hessian at the optimum, scaled."""
 
-from typing import Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
+
+from ._chart import value_grad_hessian
 
 
 def covariance(
@@ -14,6 +17,8 @@ def covariance(
     num_residuals: int | None = None,
     maximised: bool = False,
     rtol: float | None = None,
+    fn: Callable[[Any, Any], Any] | None = None,
+    args: Any = None,
 ) -> Float[Array, "*batch n n"]:
     """The covariance of a solution in the chart at it: Σ such that the uncertain
     point is `mj.retract(sol.value, δ)` with δ ~ N(0, Σ), from the chart Hessian H
@@ -47,6 +52,11 @@ def covariance(
         and the curvature is −H.
     - `rtol`: eigenvalues of H below `rtol` times the largest |eigenvalue| count as
         zero; default 10·n·eps of the dtype.
+    - `fn`, `args`: the objective that was solved and its data. Needed only for a
+        solution that keeps no dense Hessian: the operator path of `mj.Newton`
+        (chosen by `hessian="auto"` for large tangents, e.g. a many-rotation average),
+        which works with Hessian-vector products. H is then formed at `sol.value` by
+        `mj.value_grad_hessian(fn, sol.value, args)`, one n × n matrix.
 
     **Returns:**
 
@@ -60,12 +70,21 @@ def covariance(
     negative eigenvalue) Σ has negative variances and is no covariance at all.
     """
     stats = sol.stats
-    if "hessian" not in stats:
+    if "value" not in stats:
         raise ValueError(
-            "covariance needs sol.stats['hessian']: a solution from a manifold_jax solver "
-            "(mj.minimise, mj.maximise, mj.least_squares, mj.batch_minimise)."
+            "covariance needs a solution of a manifold_jax solver (mj.minimise, mj.maximise, "
+            "mj.least_squares, mj.batch_minimise); this one has no sol.stats['value']."
         )
-    hessian = jnp.asarray(stats["hessian"])
+    if "hessian" in stats:
+        hessian = jnp.asarray(stats["hessian"])
+    elif fn is not None:
+        hessian = value_grad_hessian(fn, sol.value, args)[2]
+    else:
+        raise ValueError(
+            "covariance: this solution keeps no dense Hessian (the operator path of mj.Newton, "
+            "taken for large tangents, works with Hessian-vector products only): pass the "
+            "objective and its data, mj.covariance(sol, fn=fn, args=args), to form H at sol.value."
+        )
     value = jnp.asarray(stats["value"])
     if maximised:
         hessian, value = -hessian, -value

@@ -185,3 +185,29 @@ def test_bad_arguments_are_refused():
         mj.covariance(sol, scale="residuals", num_residuals=3)
     with pytest.raises(ValueError, match="scale"):
         mj.covariance(sol, scale="fisher")  # pyright: ignore[reportArgumentType]  # a wrong scale on purpose
+
+
+def _many_rotations_cost(rotations, data):
+    """200 independent Wahba problems summed: one objective of tangent dimension 600,
+    which `mj.minimise` solves on the operator path (no dense Hessian kept)."""
+    u, v = data
+    return jnp.sum((u - rotations[:, None].apply(v)) ** 2)
+
+
+def test_covariance_of_an_operator_path_solution():
+    """Above the operator threshold the solution has no sol.stats['hessian']: the error
+    says to pass fn and args, and with them Σ is the pseudo-inverse of the closed-form
+    Hessian, block-diagonal with each problem's full Wahba Hessian at the SVD optimum."""
+    u, v, w = wahba_problems(200, n_points=6, noise=0.05, seed=23)
+    data = (jnp.asarray(u), jnp.asarray(v))
+    sol = mj.minimise(_many_rotations_cost, mj.SO3.identity((200,)), data)
+    assert sol.result == optx.RESULTS.successful and "hessian" not in sol.stats
+    with pytest.raises(ValueError, match="fn=fn, args=args"):
+        mj.covariance(sol)
+    sigma = mj.covariance(sol, fn=_many_rotations_cost, args=data)
+    best = wahba_closed_form(u, v, np.ones(u.shape[:2]))
+    blocks = _wahba_hessian(u, v, np.ones(u.shape[:2]), best)
+    expected = np.zeros((600, 600))
+    for k in range(200):
+        expected[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] = np.linalg.inv(blocks[k])
+    np.testing.assert_allclose(np.asarray(sigma), expected, atol=1e-8 * np.max(np.abs(expected)))
