@@ -42,6 +42,14 @@ from ._manifold import (
 )
 
 
+_BRIDGE = (
+    "Give the optimiser tangents, never points: state = tx.init(mj.zero_tangent(params)); "
+    "updates, state = tx.update(mj.tangent_grad(loss)(params, ...), state, mj.zero_tangent(params)); "
+    "params = mj.apply_updates(params, updates) (optax.apply_updates adds arrays leafwise and "
+    "cannot move a point)."
+)
+
+
 def _leaf_dtype(leaf):
     return tangent_dtype(leaf) if is_point(leaf) else jnp.result_type(leaf)
 
@@ -57,8 +65,21 @@ def _structured(params: PyTree, flat: Array) -> PyTree:
 def _flat(params: PyTree, tangent: PyTree) -> Array:
     """The inverse of `_structured`, checking that each leaf has its tangent shape."""
     points, treedef = jax.tree.flatten(params, is_leaf=is_point)
-    pieces = treedef.flatten_up_to(tangent)
+    try:
+        pieces = treedef.flatten_up_to(tangent)
+    except (ValueError, TypeError) as error:
+        raise ValueError(
+            f"the updates do not have the structure of mj.zero_tangent(params) ({error}); "
+            f"{_BRIDGE}"
+        ) from None
     for leaf, piece in zip(points, pieces):
+        if is_point(piece):
+            # The optimiser was given the points themselves: tx.init(params) makes its
+            # state, and then its updates, of quaternions, and a step in R⁴ leaves SO(3).
+            raise ValueError(
+                f"the updates hold a manifold point ({type(piece).__name__}) where its tangent "
+                f"array belongs: the optimiser was given the points themselves. {_BRIDGE}"
+            )
         if jnp.shape(piece) != leaf_tangent_shape(leaf):
             raise ValueError(
                 f"a tangent of shape {jnp.shape(piece)} for a parameter whose tangent shape is "

@@ -141,3 +141,20 @@ def test_zero_tangent_and_apply_updates():
     np.testing.assert_allclose(np.asarray(moved["scale"]), np.asarray(updates["scale"]), atol=0)
     with pytest.raises(ValueError, match="tangent shape"):
         mj.apply_updates(params, {**updates, "pose": jnp.zeros(7)})
+
+
+def test_points_given_to_the_optimiser_are_refused_by_name():
+    """tx.init(params) on the points themselves makes optax's state, and so its updates,
+    of quaternions: mj.apply_updates refuses them and names the bridge, as it does for
+    updates of another structure (a missing leaf)."""
+    params = (mj.SO3.identity(), jnp.zeros(3))
+    tx = optax.sgd(0.1)
+    state = tx.init(params)  # the mistake: points, not mj.zero_tangent(params)
+    updates, _ = tx.update(jax.tree.map(jnp.ones_like, params), state, params)
+    with pytest.raises(ValueError, match=r"manifold point \(SO3\).*tx.init\(mj.zero_tangent\(params\)\)"):
+        mj.apply_updates(params, updates)
+    with pytest.raises(ValueError, match=r"structure of mj.zero_tangent\(params\).*mj.apply_updates"):
+        mj.apply_updates(params, (jnp.zeros(3),))
+    # The bridge as documented moves the point and keeps it a rotation.
+    moved = mj.apply_updates(params, (jnp.array([0.1, 0.0, 0.0]), jnp.ones(3)))
+    np.testing.assert_allclose(np.asarray(moved[0].log()), [0.1, 0.0, 0.0], atol=1e-12)
