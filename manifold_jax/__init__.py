@@ -19,6 +19,7 @@ from ._manifold import (
     retract as retract,
     tangent_dim as tangent_dim,
 )
+from ._means import geodesic_mean as geodesic_mean
 from ._minimise import least_squares as least_squares, maximise as maximise, minimise as minimise
 from ._multistart import multistart as multistart
 from ._newton import Newton as Newton

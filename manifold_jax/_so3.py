@@ -195,7 +195,7 @@ class SO3(AbstractManifold):
         blind to the sign of each qᵢ (q and −q are one rotation). The mean is over every
         batch axis; use `jax.vmap` for means along one of several. It is not the
         geodesic (Karcher) mean, which minimises Σ wᵢ θᵢ² (θᵢ the angle from R to Rᵢ):
-        that is an `mj.minimise` of that cost, for which this mean is a good start.
+        that is `mj.geodesic_mean`, a Newton solve started from this mean.
 
         **Arguments:**
 

@@ -9,6 +9,7 @@ tests ported), NumPy indexing of the stored arrays, and the chordal cost
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
@@ -179,3 +180,35 @@ def test_scipy_mean_input_validation():
     h = 1e-6
     fd = (angle(w + jnp.array([h, 0.0])) - angle(w - jnp.array([h, 0.0]))) / (2 * h)
     np.testing.assert_allclose(jax.grad(angle)(w)[0], fd, rtol=1e-6)
+
+
+# -- mj.geodesic_mean -------------------------------------------------------------------
+
+_geodesic = jax.jit(lambda r, w: mj.geodesic_mean(r, w, throw=False))
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), spread=st.floats(0.01, 1.0))
+def test_geodesic_mean_is_stationary_in_scipy(seed, spread):
+    """At the geodesic mean R, Σ wᵢ log(Rᵀ Rᵢ) = 0 (the Karcher condition), checked with
+    scipy's rotation vectors; and it is no farther from the rotations than the chordal mean."""
+    rng = np.random.default_rng(seed)
+    theirs = Rotation.random(random_state=seed) * Rotation.from_rotvec(spread * rng.normal(size=(9, 3)))  # pyright: ignore[reportCallIssue]
+    weights = rng.uniform(0.1, 2, 9)
+    sol = _geodesic(mj.SO3.from_scipy(theirs), jnp.asarray(weights))
+    assert sol.result == optx.RESULTS.successful
+    mean = Rotation.from_quat(np.asarray(sol.value.wxyz), scalar_first=True)
+    stationarity = np.sum(weights[:, None] * (mean.inv() * theirs).as_rotvec(), axis=0)
+    np.testing.assert_allclose(stationarity, 0.0, atol=1e-9)
+    spread_of = lambda r: np.sum(weights * (r.inv() * theirs).magnitude() ** 2)  # noqa: E731
+    assert spread_of(mean) <= spread_of(theirs.mean(weights=weights)) + 1e-12
+
+
+def test_geodesic_mean_about_one_axis_is_the_mean_angle():
+    angles = np.array([0.9, -0.2, 0.4, 1.3])
+    weights = np.array([1.0, 2.0, 0.5, 1.0])
+    r = mj.SO3.exp(jnp.asarray(angles[:, None] * np.array([[0.0, 1.0, 0.0]])))
+    sol = mj.geodesic_mean(r, jnp.asarray(weights))
+    np.testing.assert_allclose(np.asarray(sol.value.log()), [0, np.average(angles, weights=weights), 0], atol=1e-12)
+    with pytest.raises(ValueError, match="batch shape"):
+        mj.geodesic_mean(mj.SO3.identity())
