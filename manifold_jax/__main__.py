@@ -46,6 +46,7 @@ from collections import Counter
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
 from . import __version__
 from ._batch import batch_minimise
@@ -104,18 +105,37 @@ def _status(what: str):
 # -- solving ----------------------------------------------------------------------------
 
 
-def _result_names(codes: np.ndarray, enumeration) -> np.ndarray:
-    """The codes of a solve's `sol.result` as the names of their entries in its own
-    enumeration class (`optimistix.RESULTS`, or any extension of it that the solver
-    returns), so that new kinds of result show up without a table here."""
-    # equinox's Enumeration has no public list of its entries' names; this registry
-    # (name -> item) is where it keeps them.
-    names = {int(item._value): name for name, item in enumeration._name_to_item.items()}
-    return (
-        np.array([names.get(int(c), f"result {int(c)}") for c in codes], dtype=str)
-        if codes.size
-        else np.array([], dtype=str)
+# The outcomes a solve can report, by their public names in `optimistix.RESULTS`
+# (equinox's enumerations have no public list of entries). A name that the installed
+# optimistix lacks is skipped; a code matching none is written as "unknown".
+_RESULT_NAMES = tuple(
+    name
+    for name in (
+        "successful",
+        "nonlinear_max_steps_reached",
+        "nonlinear_divergence",
+        "nonfinite",
+        "max_steps_reached",
+        "singular",
+        "breakdown",
+        "stagnation",
+        "conlim",
+        "nonfinite_input",
     )
+    if hasattr(optx.RESULTS, name)
+)
+
+
+def _result_codes(result) -> jax.Array:
+    """Each problem's `sol.result` as an index into `_RESULT_NAMES` (−1: none), by the
+    enumeration's public comparison."""
+    matches = jnp.stack([result == getattr(optx.RESULTS, name) for name in _RESULT_NAMES])
+    return jnp.where(jnp.any(matches, axis=0), jnp.argmax(matches, axis=0), -1)
+
+
+def _result_names(codes: np.ndarray) -> np.ndarray:
+    """The indices of `_result_codes` as names."""
+    return np.array([_RESULT_NAMES[c] if c >= 0 else "unknown" for c in codes.tolist()], dtype=str)
 
 
 def _padding_problem(rows: int) -> WahbaData:
@@ -155,14 +175,12 @@ class _Progress:
 
 @functools.lru_cache(maxsize=4)
 def _compiled_solve(chunk: int, dtype, max_steps: int, x64: bool):
-    """The compiled solve of one chunk, and the enumeration class of its results
-    (`x64` is part of the key: it changes what is compiled)."""
-    enumeration = []
+    """The compiled solve of one chunk (`x64` is part of the key: it changes what is
+    compiled)."""
 
     def solve(chunk_data):
         y0 = SO3.identity((chunk,), dtype=dtype)
         sol = batch_minimise(wahba_cost, y0, chunk_data, max_steps=max_steps)
-        enumeration[:] = [sol.result._enumeration]
         wxyz = sol.value.wxyz
         wxyz = jnp.where(wxyz[:, :1] < 0, -wxyz, wxyz)  # q and −q: report w ≥ 0
         stats = sol.stats
@@ -170,7 +188,7 @@ def _compiled_solve(chunk: int, dtype, max_steps: int, x64: bool):
             wxyz,
             SO3(wxyz).as_matrix(),
             stats["num_steps"],
-            sol.result._value,
+            _result_codes(sol.result),
             stats["grad_norm"],
             stats["min_eigenvalue"],
         )
@@ -181,7 +199,7 @@ def _compiled_solve(chunk: int, dtype, max_steps: int, x64: bool):
             u=jnp.zeros((chunk, 3, 3), dtype), v=jnp.zeros((chunk, 3, 3), dtype), offset=jnp.zeros((chunk,), dtype)
         )
     )
-    return jax.jit(solve).lower(shapes).compile(), enumeration
+    return jax.jit(solve).lower(shapes).compile()
 
 
 def _solve_wahba(
@@ -205,7 +223,7 @@ def _solve_wahba(
     as_device = lambda d: jax.tree.map(lambda x: jnp.asarray(x, dtype=dtype), d)
     start = time.perf_counter()
     with _status("compiling the solver"):
-        compiled, enumeration = _compiled_solve(chunk, jnp.dtype(dtype), max_steps, jax.config.read("jax_enable_x64"))
+        compiled = _compiled_solve(chunk, jnp.dtype(dtype), max_steps, jax.config.read("jax_enable_x64"))
     compile_seconds = time.perf_counter() - start
 
     fastest, outputs = np.inf, []
@@ -231,7 +249,7 @@ def _solve_wahba(
         wxyz=wxyz,
         matrix=matrix,
         num_steps=num_steps,
-        status=_result_names(codes, enumeration[0]),
+        status=_result_names(codes),
         grad_norm=grad_norm,
         min_eigenvalue=min_eigenvalue,
         compile_seconds=compile_seconds,
@@ -405,6 +423,31 @@ def _sensitivity(u, v, weights, matrix, usable) -> np.ndarray:
     return out
 
 
+def _power_of_two(largest: np.ndarray) -> np.ndarray:
+    """2⁻ᵉ with 2ᵉ⁻¹ ≤ `largest` < 2ᵉ where that is positive and finite, else 1: a
+    factor that scales exactly (no rounding) and brings `largest` into [½, 1)."""
+    usable = (largest > 0) & np.isfinite(largest)
+    _, exponent = np.frexp(np.where(usable, largest, 1.0))
+    return np.where(usable, np.ldexp(1.0, -exponent), 1.0)
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    """Each row of (N, n, 3) scaled exactly by a power of two, its largest entry into [½, 1)."""
+    with np.errstate(invalid="ignore"):
+        largest = np.max(np.abs(x), axis=(1, 2), initial=0.0)
+    return x * _power_of_two(largest)[:, None, None]
+
+
+def _unit_weights(weights: np.ndarray | None) -> np.ndarray | None:
+    """Each row of weights scaled exactly by a power of two, its largest finite entry
+    into [½, 1); infinite weights stay infinite."""
+    if weights is None:
+        return None
+    with np.errstate(invalid="ignore"):
+        largest = np.max(np.where(np.isfinite(weights), np.abs(weights), 0.0), axis=1, initial=0.0)
+    return weights * _power_of_two(largest)[:, None]
+
+
 def _fit_rotations(options) -> int:
     start = time.perf_counter()
     if (
@@ -421,11 +464,15 @@ def _fit_rotations(options) -> int:
         if num_fits:
             # NaN or inf rows stay NaN here and come back as "nonfinite" from the solver.
             with _status(f"reducing {num_fits} fits"), np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+                # The rotation does not depend on a positive factor on u, v or w, and the
+                # solve's arithmetic needs them near 1 (data × 1e-160 has a cost below the
+                # smallest normal float, which XLA flushes to 0; in float32 far sooner).
+                u_unit, v_unit, weights_unit = _unit_rows(u), _unit_rows(v), _unit_weights(weights)
                 try:
-                    data = wahba_data(u, v, weights)
+                    data = wahba_data(u_unit, v_unit, weights_unit)
                 except ValueError as error:
                     raise _InputError(str(error).replace("wahba_data: ", "").replace("problem (", "row (")) from None
-                uniqueness = wahba_uniqueness(u, v, weights)
+                uniqueness = wahba_uniqueness(u_unit, v_unit, weights_unit)
             solved = _solve_wahba(data, dtype, max_steps=options.max_steps, chunk_size=options.chunk_size)
             failed = solved["status"] == "nonfinite"
             matrix = solved["matrix"].astype(np.float64)

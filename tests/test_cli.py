@@ -515,3 +515,13 @@ def test_uniqueness_is_the_flattest_curvature():
         curvature = (cost(step) - 2 * cost(0.0) + cost(-step)) / step**2
         scale = np.sum(weights[i, 1:] * np.linalg.norm(u[i, 1:], axis=-1) * np.linalg.norm(v[i, 1:], axis=-1))
         np.testing.assert_allclose(curvature, 2 * scale * ratio[i], rtol=1e-5)
+
+
+def test_status_names_by_public_comparison():
+    """Each outcome is named by comparing with optimistix's public RESULTS entries (no
+    private enumeration internals): every entry round-trips, batched too."""
+    import optimistix as optx
+
+    for name in ("successful", "nonlinear_max_steps_reached", "nonlinear_divergence", "nonfinite"):
+        item = optx.RESULTS.where(jnp.array([True, False]), getattr(optx.RESULTS, name), optx.RESULTS.successful)
+        assert list(cli._result_names(np.asarray(cli._result_codes(item)))) == [name, "successful"]
