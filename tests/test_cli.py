@@ -523,5 +523,6 @@ def test_status_names_by_public_comparison():
     import optimistix as optx
 
     for name in ("successful", "nonlinear_max_steps_reached", "nonlinear_divergence", "nonfinite"):
-        item = optx.RESULTS.where(jnp.array([True, False]), getattr(optx.RESULTS, name), optx.RESULTS.successful)
-        assert list(cli._result_names(np.asarray(cli._result_codes(item)))) == [name, "successful"]
+        pick = lambda first: optx.RESULTS.where(first, getattr(optx.RESULTS, name), optx.RESULTS.successful)  # noqa: B023, E731
+        codes = jax.vmap(lambda first: cli._result_codes(pick(first)))(jnp.array([True, False]))
+        assert list(cli._result_names(np.asarray(codes))) == [name, "successful"]
