@@ -313,10 +313,21 @@ def batch_minimise(
     of problem i (`sol.result == optx.RESULTS.successful` is a boolean mask).
 
     ```python
-    >>> data = (u, v)                      # u, v of shape (B, n, 3)
-    >>> y0 = mj.SO3.identity((B,))
-    >>> sol = mj.batch_minimise(cost, y0, data)
-    >>> ok = sol.result == optx.RESULTS.successful
+    import jax, jax.numpy as jnp
+    import optimistix as optx
+    import manifold_jax as mj
+
+    def cost(r, data):
+        u, v = data
+        return jnp.sum((u - r.apply(v)) ** 2)
+
+    B, n = 100, 10
+    v = jax.random.normal(jax.random.key(0), (B, n, 3))
+    u = mj.SO3.random(jax.random.key(1), (B, 1)).apply(v)
+    data = (u, v)                          # u, v of shape (B, n, 3)
+    y0 = mj.SO3.identity((B,))
+    sol = mj.batch_minimise(cost, y0, data)
+    ok = sol.result == optx.RESULTS.successful
     ```
 
     **Several hosts.** After `jax.distributed.initialize()`, `jax.devices()` lists the

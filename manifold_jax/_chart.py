@@ -76,8 +76,11 @@ def value_grad_hessian(
     of shape `(tangent_dim(y), tangent_dim(y))`, in the tangent order of `y`.
 
     ```python
-    >>> fn = lambda r, v: jnp.sum((r.apply(v) - v[::-1]) ** 2)
-    >>> f, g, H = mj.value_grad_hessian(fn, mj.SO3.identity(), jnp.eye(3))
+    import jax.numpy as jnp
+    import manifold_jax as mj
+
+    fn = lambda r, v: jnp.sum((r.apply(v) - v[::-1]) ** 2)
+    f, g, H = mj.value_grad_hessian(fn, mj.SO3.identity(), jnp.eye(3))   # (), (3,), (3, 3)
     ```
     """
     value, grad, hessian, _ = value_grad_hessian_aux(lambda y_, a: (fn(y_, a), None), y, args)

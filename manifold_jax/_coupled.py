@@ -287,9 +287,18 @@ def rotation_averaging_cost(
     the logarithm has no square root: `quaternion.log` switches to its Taylor series.
 
     ```python
-    >>> graph = mj.objectives.RotationGraph(i, j, mj.SO3(wxyz_ij), weights)
-    >>> start = mj.objectives.chordal_initialisation(graph)
-    >>> sol = mj.minimise(mj.objectives.rotation_averaging_cost, start, graph)
+    import jax, jax.numpy as jnp
+    import manifold_jax as mj
+
+    K = 10                                          # a ring of K rotations and its chords
+    truth = mj.SO3.random(jax.random.key(0), (K,))
+    i = jnp.concatenate([jnp.arange(K), jnp.arange(K)])
+    j = jnp.concatenate([(jnp.arange(K) + 1) % K, (jnp.arange(K) + 3) % K])
+    wxyz_ij = (jax.tree.map(lambda x: x[i], truth).inverse() @ jax.tree.map(lambda x: x[j], truth)).wxyz
+    weights = jnp.ones(len(i))
+    graph = mj.objectives.RotationGraph(i, j, mj.SO3(wxyz_ij), weights)
+    start = mj.objectives.chordal_initialisation(graph)
+    sol = mj.minimise(mj.objectives.rotation_averaging_cost, start, graph)
     ```
 
     **Several devices.** The cost sums over edges, so a graph too large for one device
@@ -394,9 +403,19 @@ def pose_graph_cost(poses: SE3, graph: PoseGraph) -> Float[Scalar, ""]:
     Finite, with finite derivatives, at zero residual (the logarithm's Taylor branches).
 
     ```python
-    >>> data = mj.g2o.read("sphere.g2o")
-    >>> start = mj.objectives.pose_graph_initialisation(data.graph)
-    >>> sol = mj.minimise(mj.objectives.pose_graph_cost, start, data.graph)
+    import jax, jax.numpy as jnp
+    import manifold_jax as mj
+
+    K = 8                                           # a chain of K poses and loop closures
+    truth = mj.SE3.random(jax.random.key(0), (K,))
+    i = jnp.concatenate([jnp.arange(K - 1), jnp.arange(K - 3)])
+    j = jnp.concatenate([jnp.arange(1, K), jnp.arange(3, K)])
+    relative = jax.tree.map(lambda x: x[i], truth).inverse() @ jax.tree.map(lambda x: x[j], truth)
+    mj.g2o.write("sphere.g2o", truth, mj.objectives.PoseGraph(i, j, relative, num_nodes=K))
+
+    data = mj.g2o.read("sphere.g2o")
+    start = mj.objectives.pose_graph_initialisation(data.graph)
+    sol = mj.minimise(mj.objectives.pose_graph_cost, start, data.graph)
     ```
 
     **Several devices.** As for `rotation_averaging_cost`: shard the graph's arrays
@@ -587,8 +606,18 @@ def chordal_initialisation(
     `eqx.error_if`): their rotations are not determined.
 
     ```python
-    >>> start = mj.objectives.chordal_initialisation(graph)
-    >>> sol = mj.minimise(mj.objectives.rotation_averaging_cost, start, graph)
+    import jax, jax.numpy as jnp
+    import manifold_jax as mj
+
+    K = 10                                          # a ring of K rotations and its chords
+    truth = mj.SO3.random(jax.random.key(0), (K,))
+    i = jnp.concatenate([jnp.arange(K), jnp.arange(K)])
+    j = jnp.concatenate([(jnp.arange(K) + 1) % K, (jnp.arange(K) + 3) % K])
+    relative = jax.tree.map(lambda x: x[i], truth).inverse() @ jax.tree.map(lambda x: x[j], truth)
+    graph = mj.objectives.RotationGraph(i, j, relative)
+
+    start = mj.objectives.chordal_initialisation(graph)
+    sol = mj.minimise(mj.objectives.rotation_averaging_cost, start, graph)
     ```
     """
     name = "chordal_initialisation"
@@ -645,8 +674,18 @@ def pose_graph_initialisation(
     `eqx.error_if`), as in `chordal_initialisation`.
 
     ```python
-    >>> start = mj.objectives.pose_graph_initialisation(graph)
-    >>> sol = mj.minimise(mj.objectives.pose_graph_cost, start, graph)
+    import jax, jax.numpy as jnp
+    import manifold_jax as mj
+
+    K = 8                                           # a chain of K poses and loop closures
+    truth = mj.SE3.random(jax.random.key(0), (K,))
+    i = jnp.concatenate([jnp.arange(K - 1), jnp.arange(K - 3)])
+    j = jnp.concatenate([jnp.arange(1, K), jnp.arange(3, K)])
+    relative = jax.tree.map(lambda x: x[i], truth).inverse() @ jax.tree.map(lambda x: x[j], truth)
+    graph = mj.objectives.PoseGraph(i, j, relative, num_nodes=K)
+
+    start = mj.objectives.pose_graph_initialisation(graph)
+    sol = mj.minimise(mj.objectives.pose_graph_cost, start, graph)
     ```
     """
     name = "pose_graph_initialisation"

@@ -85,8 +85,11 @@ class AtomicFile:
     renames it over the output; leaving the `with` block without a commit removes it.
 
     ```python
+    import numpy as np
+    from manifold_jax._files import AtomicFile
+
     with AtomicFile("out.npz") as output:
-        ...  # the work
+        arrays = {"x": np.arange(3.0)}  # the work
         output.commit(lambda file: np.savez(file, **arrays))
     ```
 

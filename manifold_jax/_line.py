@@ -46,9 +46,12 @@ class Line3(AbstractManifold):
     and two representations of one line, in any gauge and orientation, are 0 apart.
 
     ```python
-    >>> line = mj.Line3.from_point_direction(jnp.array([1.0, 2.0, 3.0]), jnp.array([0.0, 0.0, 1.0]))
-    >>> line.point                                      # [1, 2, 0]
-    >>> line.distance(jnp.array([[1.0, 2.0, 9.0], [4.0, 6.0, 0.0]]))   # [0, 5]
+    import jax.numpy as jnp
+    import manifold_jax as mj
+
+    line = mj.Line3.from_point_direction(jnp.array([1.0, 2.0, 3.0]), jnp.array([0.0, 0.0, 1.0]))
+    line.point                                      # ≈ [1, 2, 0]
+    line.distance(jnp.array([[1.0, 2.0, 9.0], [4.0, 6.0, 0.0]]))   # ≈ [0, 5]
     ```
     """
 

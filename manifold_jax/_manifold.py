@@ -155,8 +155,10 @@ def tangent_dim(y: PyTree) -> int:
     arrays (arrays are Euclidean; a batch of N points counts N times).
 
     ```python
-    >>> mj.tangent_dim((mj.SO3.identity(), jnp.zeros(2)))
-    5
+    import jax.numpy as jnp
+    import manifold_jax as mj
+
+    assert mj.tangent_dim((mj.SO3.identity(), jnp.zeros(2))) == 5
     ```
     """
     return sum(leaf_size(leaf) for leaf in point_leaves(y))
@@ -196,8 +198,11 @@ def retract(y: PyTree, tangent: Float[Array, " n"]) -> PyTree:
     `tangent` (in `jax.tree.leaves` order; arrays by addition).
 
     ```python
-    >>> y = (mj.SO3.identity(), jnp.zeros(2))
-    >>> rotation, offset = mj.retract(y, jnp.array([0.1, 0.0, 0.0, 1.0, 2.0]))
+    import jax.numpy as jnp
+    import manifold_jax as mj
+
+    y = (mj.SO3.identity(), jnp.zeros(2))
+    rotation, offset = mj.retract(y, jnp.array([0.1, 0.0, 0.0, 1.0, 2.0]))   # offset = [1, 2]
     ```
     """
     return _retract_with("retract", y, tangent)

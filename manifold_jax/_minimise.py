@@ -139,11 +139,18 @@ def minimise(
     estimates.
 
     ```python
-    >>> def cost(r, data):
-    ...     u, v = data
-    ...     return jnp.sum((u - r.apply(v)) ** 2)
-    >>> sol = mj.minimise(cost, mj.SO3.identity(), (u, v))
-    >>> sol.value.as_matrix(), sol.stats["num_steps"]
+    import jax, jax.numpy as jnp
+    import manifold_jax as mj
+
+    v = jax.random.normal(jax.random.key(0), (20, 3))
+    u = mj.SO3.exp(jnp.array([0.1, 0.2, 0.3])).apply(v)
+
+    def cost(r, data):
+        u, v = data
+        return jnp.sum((u - r.apply(v)) ** 2)
+
+    sol = mj.minimise(cost, mj.SO3.identity(), (u, v))
+    sol.value.as_matrix(), sol.stats["num_steps"]
     ```
     """
     solver = Newton() if solver is None else solver

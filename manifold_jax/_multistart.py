@@ -185,8 +185,16 @@ def multistart(
     starts may find a better one.
 
     ```python
-    >>> sol = mj.multistart(cost, mj.SO3.covering(24), data, maximise=True)
-    >>> sol.value, sol.stats["starts_at_best"]
+    import jax, jax.numpy as jnp
+    import manifold_jax as mj
+
+    def cost(r, data):                             # the paper's eq. 5: Σ (uᵢᵀ R vᵢ)²
+        u, v = data
+        return jnp.sum(jnp.sum(u * r.apply(v), axis=-1) ** 2)
+
+    data = tuple(jax.random.normal(jax.random.key(0), (2, 20, 3)))
+    sol = mj.multistart(cost, mj.SO3.covering(24), data, maximise=True)
+    sol.value, sol.stats["starts_at_best"]
     ```
     """
     size = _num_starts(starts)

@@ -23,9 +23,12 @@ class SE3(AbstractManifold):
     independently, which is what the paper's derivatives assume.)
 
     ```python
-    >>> pose = mj.SE3(mj.SO3.exp(jnp.array([0.0, 0.0, jnp.pi / 2])), jnp.array([1.0, 0.0, 0.0]))
-    >>> pose.apply(jnp.array([1.0, 0.0, 0.0]))   # ≈ [1, 1, 0]
-    >>> pose.as_matrix()                          # 4×4, last row [0, 0, 0, 1]
+    import jax.numpy as jnp
+    import manifold_jax as mj
+
+    pose = mj.SE3(mj.SO3.exp(jnp.array([0.0, 0.0, jnp.pi / 2])), jnp.array([1.0, 0.0, 0.0]))
+    pose.apply(jnp.array([1.0, 0.0, 0.0]))   # ≈ [1, 1, 0]
+    pose.as_matrix()                          # 4×4, last row [0, 0, 0, 1]
     ```
     """
 

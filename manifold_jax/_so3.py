@@ -23,8 +23,11 @@ class SO3(AbstractManifold):
     frame. q and −q are the same rotation.
 
     ```python
-    >>> r = mj.SO3.exp(jnp.array([0.0, 0.0, jnp.pi / 2]))
-    >>> r.apply(jnp.array([1.0, 0.0, 0.0]))   # ≈ [0, 1, 0]
+    import jax.numpy as jnp
+    import manifold_jax as mj
+
+    r = mj.SO3.exp(jnp.array([0.0, 0.0, jnp.pi / 2]))
+    r.apply(jnp.array([1.0, 0.0, 0.0]))   # ≈ [0, 1, 0]
     ```
     """
 

@@ -101,8 +101,11 @@ class S2(AbstractManifold):
     `retract(local(other))` has other's vector for any gauge of either point.
 
     ```python
-    >>> v = mj.S2.from_vector(jnp.array([0.0, 0.0, 2.0]))
-    >>> v.retract(jnp.array([jnp.pi / 2, 0.0])).vector   # ≈ [0, -1, 0]
+    import jax.numpy as jnp
+    import manifold_jax as mj
+
+    v = mj.S2.from_vector(jnp.array([0.0, 0.0, 2.0]))
+    v.retract(jnp.array([jnp.pi / 2, 0.0])).vector   # ≈ [0, -1, 0]
     ```
     """
 

@@ -291,9 +291,14 @@ def steihaug(
     **Returns:** a `SteihaugResult`.
 
     ```python
-    >>> grad, hvp = chart_hvp(fn, y, args)
-    >>> result = steihaug(hvp, grad, 1.0)
-    >>> result.step, result.decrease, result.interior
+    import jax.numpy as jnp
+    import manifold_jax as mj
+    from manifold_jax._steihaug import chart_hvp, steihaug
+
+    fn = lambda r, v: (jnp.sum((r.apply(v) - v[::-1]) ** 2), None)   # (value, aux)
+    grad, hvp = chart_hvp(fn, mj.SO3.identity(), jnp.eye(3))
+    result = steihaug(hvp, grad, 1.0)
+    result.step, result.decrease, result.interior
     ```
     """
     n = grad.shape[0]

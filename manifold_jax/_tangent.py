@@ -6,6 +6,14 @@ optimiser, by an array of its tangent shape, and the update is applied by retrac
 that leaf:
 
 ```python
+import jax, jax.numpy as jnp
+import optax
+import manifold_jax as mj
+
+v = jax.random.normal(jax.random.key(0), (50, 3))
+batch = (mj.SO3.exp(jnp.array([0.3, -0.2, 0.1])).apply(v) + 1.0, v)
+loss = lambda params, batch: jnp.mean((batch[0] - params[0].apply(batch[1]) - params[1]) ** 2)
+
 params = (mj.SO3.identity(), jnp.zeros(3))
 tx = optax.adam(1e-2)
 state = tx.init(mj.zero_tangent(params))          # each point → its tangent array
@@ -107,8 +115,10 @@ def zero_tangent(params: PyTree) -> PyTree:
     leaves the same way.
 
     ```python
-    >>> mj.zero_tangent((mj.SO3.identity(), jnp.zeros(2)))
-    (Array([0., 0., 0.]), Array([0., 0.]))
+    import jax.numpy as jnp
+    import manifold_jax as mj
+
+    mj.zero_tangent((mj.SO3.identity(), jnp.zeros(2)))   # (Array([0., 0., 0.]), Array([0., 0.]))
     ```
     """
     params = to_points(params)

@@ -114,9 +114,19 @@ class G2OFile(eqx.Module):
         `ids[k]` in the file.
 
     ```python
-    >>> data = mj.g2o.read("sphere.g2o")
-    >>> sol = mj.minimise(mj.objectives.pose_graph_cost, data.poses, data.graph)
-    >>> mj.g2o.write("solved.g2o", sol.value, data.graph, ids=data.ids)
+    import jax, jax.numpy as jnp
+    import manifold_jax as mj
+
+    K = 8                                           # a chain of K poses and loop closures
+    truth = mj.SE3.random(jax.random.key(0), (K,))
+    i = jnp.concatenate([jnp.arange(K - 1), jnp.arange(K - 3)])
+    j = jnp.concatenate([jnp.arange(1, K), jnp.arange(3, K)])
+    relative = jax.tree.map(lambda x: x[i], truth).inverse() @ jax.tree.map(lambda x: x[j], truth)
+    mj.g2o.write("sphere.g2o", truth, mj.objectives.PoseGraph(i, j, relative, num_nodes=K))
+
+    data = mj.g2o.read("sphere.g2o")
+    sol = mj.minimise(mj.objectives.pose_graph_cost, data.poses, data.graph)
+    mj.g2o.write("solved.g2o", sol.value, data.graph, ids=data.ids)
     ```
     """
 

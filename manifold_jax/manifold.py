@@ -8,11 +8,13 @@ changes. `mj.retract`, `mj.local` and `mj.tangent_dim` are the same functions un
 their flat names (as `jaxlie.manifold` collects jaxlie's).
 
 ```python
->>> y = (mj.SO3.identity(), jnp.zeros(2))
->>> mj.manifold.tangent_dim(y)
-5
->>> z = mj.manifold.retract(y, jnp.array([0.1, 0.0, 0.0, 1.0, 2.0]))
->>> mj.manifold.local(y, z)          # the same tangent vector back
+import jax.numpy as jnp
+import manifold_jax as mj
+
+y = (mj.SO3.identity(), jnp.zeros(2))
+assert mj.manifold.tangent_dim(y) == 5
+z = mj.manifold.retract(y, jnp.array([0.1, 0.0, 0.0, 1.0, 2.0]))
+mj.manifold.local(y, z)          # the same tangent vector back
 ```
 """
 
