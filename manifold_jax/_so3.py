@@ -211,8 +211,11 @@ class SO3(AbstractManifold):
         (the derivative exists where the largest eigenvalue is simple).
 
         ```python
-        >>> r = mj.SO3.exp(jnp.array([[0.1, 0.0, 0.0], [-0.1, 0.0, 0.0]]))
-        >>> r.mean().log()   # ≈ [0, 0, 0]
+        import jax.numpy as jnp
+        import manifold_jax as mj
+
+        r = mj.SO3.exp(jnp.array([[0.1, 0.0, 0.0], [-0.1, 0.0, 0.0]]))
+        r.mean().log()   # ≈ [0, 0, 0]
         ```
         """
         if not self.batch_shape or math.prod(self.batch_shape) == 0:
