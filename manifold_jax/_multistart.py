@@ -140,6 +140,7 @@ def multistart(
     options: dict[str, Any] | None = None,
     chunk_size: int | None = None,
     batched: bool = False,
+    compress: bool | None = None,
 ) -> optx.Solution:
     """Minimise (or maximise) `fn(y, args)` from each of K starting points, as one
     batch, and return the best solution.
@@ -154,8 +155,8 @@ def multistart(
 
     **Arguments:**
 
-    - `fn`, `solver`, `max_steps`, `adjoint`, `has_aux`, `options`: as for
-        `mj.minimise`.
+    - `fn`, `solver`, `max_steps`, `adjoint`, `has_aux`, `options`, `compress`: as for
+        `mj.minimise` (the compression is decided once, for one start's shapes).
     - `starts`: K starting points: any point pytree whose arrays all have the leading
         axis K, e.g. `mj.SO3.covering(24)`, or `(mj.SO3.covering(24), jnp.ones(24))`
         for a product. `mj.SO3.covering`, `mj.S2.covering` and `mj.Line3.covering`
@@ -202,7 +203,13 @@ def multistart(
         raise ValueError(f"multistart: chunk_size must be a positive integer or None; got {chunk_size!r}.")
     entry = _maximise if maximise else _minimise
     solve_options: dict[str, Any] = dict(
-        solver=solver, max_steps=max_steps, throw=False, adjoint=adjoint, has_aux=has_aux, options=options
+        solver=solver,
+        max_steps=max_steps,
+        throw=False,
+        adjoint=adjoint,
+        has_aux=has_aux,
+        options=options,
+        compress=compress,
     )
 
     def one_problem(problem_args, starts_chunk):
