@@ -51,12 +51,15 @@ from ._steihaug import (
 )
 from ._trust_region import (
     FLAT_CURVATURE,
+    FLAT_GRADIENT,
     Spectrum,
     condition_number,
     is_converged,
     model_decrease,
+    convergence_checks,
     model_spectrum,
     newton_step,
+    null_space_dim,
 )
 
 # optimistix's results cannot be extended (its loop combines them with its own
@@ -69,6 +72,9 @@ NOT_A_MINIMUM = optx.RESULTS.nonlinear_divergence
 # neutral to both radius rules (between Newton's `low_cutoff` 0.25 and `high_cutoff`
 # 0.75; LM's update divides Δ by max(1/3, 1 − (2·0.5 − 1)³) = 1).
 _NEWTON_WORKED_RATIO = 0.5
+# A predicted decrease below this many eps times |f| is not registered by the
+# difference of f (`_decrease_ratio`).
+_RESOLVABLE = 100
 # A Newton step at the rounding floor that is longer than this fraction of the previous
 # one has stopped converging (a converging one shrinks quadratically; `_at_rounding_floor`).
 _FLOOR_SHRINK = 0.5
@@ -89,6 +95,52 @@ def working_dtype(y: PyTree, f_dtype) -> jnp.dtype:
     steps however precise f is, so tolerances follow whichever is coarser."""
     point = jnp.dtype(tangent_dtype(y))
     return point if jnp.finfo(point).eps >= jnp.finfo(f_dtype).eps else jnp.dtype(f_dtype)
+
+
+def _resolved(curvatures: Array) -> Bool[Array, ""]:
+    """Whether the model's curvature is above the subnormal range by more than the
+    working precision. Below it the arithmetic has lost digits (XLA flushes subnormals
+    to zero on CPU), and a model of zeros is no evidence of a minimum: data × 1e-155
+    in float64 gives a cost of 1e-310, whose every derivative is flushed to 0."""
+    finfo = jnp.finfo(curvatures.dtype)
+    return jnp.max(jnp.abs(curvatures), initial=0.0) > finfo.tiny / finfo.eps
+
+
+class Checks(eqx.Module):
+    """The evidence of a minimum at the last accepted point, check by check (in
+    `sol.stats["checks"]`; `successful` needs all but `at_rounding_floor`):
+
+    - `step_small`: the Newton step is within tolerance, or at the rounding floor;
+    - `at_rounding_floor`: it is, by the rounding-floor rule (`_at_rounding_floor`);
+    - `no_slope`: g has no component along a direction of zero curvature;
+    - `convex`: no curvature is negative beyond rounding;
+    - `resolved`: the model's curvature is above the subnormal range (`_resolved`);
+    - `null_space_dim`: the number of flat directions without slope, which are no
+      evidence against a minimum (a gauge freedom: 6 for a pose graph without an
+      anchor, 3 for rotation averaging); −1 on the operator path, which does not
+      count them.
+    """
+
+    step_small: Bool[Array, ""]
+    at_rounding_floor: Bool[Array, ""]
+    no_slope: Bool[Array, ""]
+    convex: Bool[Array, ""]
+    resolved: Bool[Array, ""]
+    null_space_dim: Int[Array, ""]
+
+    @classmethod
+    def none(cls) -> "Checks":
+        false = jnp.array(False)
+        return cls(false, false, false, false, false, jnp.array(0))
+
+    def as_dict(self) -> dict:
+        return {
+            "step_small": self.step_small,
+            "at_rounding_floor": self.at_rounding_floor,
+            "no_slope": self.no_slope,
+            "convex": self.convex,
+            "resolved": self.resolved,
+        }
 
 
 class ChartSolverState(eqx.Module):
@@ -120,6 +172,7 @@ class ChartSolverState(eqx.Module):
     terminate: Bool[Array, ""]
     result: optx.RESULTS
     num_accepted_steps: Int[Array, ""]
+    checks: Checks
 
 
 class _Plan(eqx.Module):
@@ -131,6 +184,7 @@ class _Plan(eqx.Module):
     is_newton: Bool[Array, ""]
     predicted_decrease: Scalar
     finite: Bool[Array, ""]
+    checks: Checks
 
 
 class AbstractChartSolver(optx.AbstractIterativeSolver):
@@ -207,6 +261,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
             num_accepted_steps=jnp.array(0),
+            checks=Checks.none(),
         )
 
     def _decrease_ratio(self, state: ChartSolverState, f_eval, grad_eval, finite) -> Scalar:
@@ -223,13 +278,21 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         (Geman–McClure, Huber) 2-cycled on such steps. The measurements behind both
         halves are in benchmarks/NOTES.md ("acceptance").
         """
-        ratio = safe_divide(state.f - f_eval, state.predicted_decrease)
-        ratio = jnp.where(state.predicted_decrease > 0, ratio, -jnp.inf)
         # One scale for both gradients, so that the comparison survives any magnitude.
         scale = jnp.maximum(jnp.max(jnp.abs(grad_eval), initial=0.0), jnp.max(jnp.abs(state.grad), initial=0.0))
         scale = usable_scale(scale)
         gradient_shrank = safe_norm(grad_eval / scale) < safe_norm(state.grad / scale)
-        trapezoid_decrease = -0.5 * (state.grad + grad_eval) @ state.proposed
+        trapezoid_decrease = -0.5 * ((state.grad + grad_eval) / scale) @ state.proposed * scale
+        # Where the predicted decrease is below what f's own rounding can register (a
+        # constant offset added to f, or a point-dependent part far smaller than f: u
+        # scaled apart from v), the difference of f is noise, while the gradients carry
+        # the point-dependent part to full precision: the trapezoid rule measures the
+        # decrease instead, for every step.
+        eps = jnp.finfo(state.f.dtype).eps
+        resolvable = state.predicted_decrease > _RESOLVABLE * eps * (jnp.abs(state.f) + jnp.abs(f_eval))
+        actual = jnp.where(resolvable, state.f - f_eval, trapezoid_decrease)
+        ratio = safe_divide(actual, state.predicted_decrease)
+        ratio = jnp.where(state.predicted_decrease > 0, ratio, -jnp.inf)
         newton_worked = state.proposed_is_newton & gradient_shrank & (trapezoid_decrease >= 0)
         ratio = jnp.where(newton_worked, jnp.maximum(ratio, _NEWTON_WORKED_RATIO), ratio)
         return jnp.where(finite, ratio, -jnp.inf)
@@ -249,7 +312,10 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         the answers that stop here are closer than a float64 SVD of the same data
         (`python benchmarks/conditioning.py`, benchmarks/NOTES.md).
         """
-        floor = jnp.finfo(dtype).eps * condition * (1 + self.norm(y))
+        # The gradient's rounding level is the one `model_spectrum` calls a slope along a
+        # flat direction noise: FLAT_GRADIENT·n·eps times the largest curvature.
+        n = tangent_dim(y)
+        floor = FLAT_GRADIENT * n * jnp.finfo(dtype).eps * condition * (1 + self.norm(y))
         floor = jnp.minimum(floor, jnp.sqrt(tolerance))
         return (newton_norm <= floor) & (newton_norm >= _FLOOR_SHRINK * previous_newton_norm)
 
@@ -262,13 +328,17 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         at_floor = self._at_rounding_floor(
             y, condition_number(spectrum), newton_norm, state.newton_norm, dtype, tolerance
         )
-        converged = is_converged(spectrum, (newton_norm <= tolerance) | at_floor)
+        step_small = (newton_norm <= tolerance) | at_floor
+        resolved = _resolved(hessian)
+        converged = is_converged(spectrum, step_small) & resolved
+        no_slope, convex = convergence_checks(spectrum)
+        checks = Checks(step_small, at_floor & (newton_norm > tolerance), no_slope, convex, resolved, null_space_dim(spectrum))
         proposed, is_newton = self.propose(grad, hessian, spectrum, radius)
         if not self.always_accept:
             limit = step_limit(y, proposed)
             proposed, is_newton = proposed * limit, is_newton & (limit >= 1)
         decrease = model_decrease(grad, hessian, proposed)
-        return _Plan(converged, newton_norm, proposed, is_newton, decrease, jnp.array(True))
+        return _Plan(converged, newton_norm, proposed, is_newton, decrease, jnp.array(True), checks)
 
     def _operator_plan(self, fn, y, args, options, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
         """Steps 2–3 from products H·v only (`_steihaug.py`), with the dense path's
@@ -317,13 +387,21 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             condition = safe_divide(jnp.abs(largest), smallest_positive)
             condition = jnp.where(jnp.isfinite(smallest_positive), condition, 1)
             at_floor = self._at_rounding_floor(y, condition, newton_norm, state.newton_norm, dtype, tolerance)
-            return convex & ((newton_norm <= tolerance) | at_floor), ~convex, lowest, smallest
+            step_small = (newton_norm <= tolerance) | at_floor
+            resolved = _resolved(largest)
+            converged = convex & step_small & resolved
+            floor_only = at_floor & (newton_norm > tolerance)
+            checks = Checks(step_small, floor_only, jnp.array(True), convex, resolved, jnp.array(-1))
+            return converged, ~convex, lowest, smallest, checks
 
         def no_evidence():
             zero = jnp.zeros((), grad.dtype)
-            return jnp.array(False), jnp.array(False), jnp.zeros_like(grad), zero
+            false = jnp.array(False)
+            # CG's solve failed its residual test (a slope CG cannot remove) or left the region.
+            checks = Checks(false, false, solved | ~result.interior, false, false, jnp.array(-1))
+            return false, false, jnp.zeros_like(grad), zero, checks
 
-        converged, saddle, lowest, lowest_curvature = jax.lax.cond(candidate, evidence, no_evidence)
+        converged, saddle, lowest, lowest_curvature, checks = jax.lax.cond(candidate, evidence, no_evidence)
         # At a saddle that g's Krylov space does not see (CG found the Newton step but
         # Lanczos found negative curvature), step to the boundary along the negative
         # Ritz direction, downhill, as the dense path's hard case does (the Ritz value
@@ -337,7 +415,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         proposed, is_newton = proposed * limit, is_newton & (limit >= 1)
         decrease = -(limit * grad_dot_step + 0.5 * limit**2 * curvature)
         finite = jnp.all(jnp.isfinite(blocks)) & jnp.all(jnp.isfinite(result.step)) & jnp.isfinite(decrease)
-        return _Plan(converged, newton_norm, proposed, is_newton, decrease, finite)
+        return _Plan(converged, newton_norm, proposed, is_newton, decrease, finite, checks)
 
     def _accept(self, state: ChartSolverState, f_eval, grad_eval, finite) -> tuple[Bool[Array, ""], Scalar]:
         """Step 1: whether `y_eval` is taken, and the radius after the step to it."""
@@ -407,6 +485,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             terminate=terminate,
             result=result,
             num_accepted_steps=state.num_accepted_steps + accept.astype(int),
+            checks=plan.checks,
         )
         return y, new_state, aux
 
@@ -428,6 +507,8 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
                 "min_eigenvalue": smallest,
                 "max_eigenvalue": largest,
                 "num_accepted_steps": state.num_accepted_steps,
+                "checks": state.checks.as_dict(),
+                "null_space_dim": state.checks.null_space_dim,
             }
             return y, aux, stats
         eigenvalues, _ = symmetric_eigh(state.hessian)
@@ -438,5 +519,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             "min_eigenvalue": eigenvalues[0] if eigenvalues.size else jnp.zeros((), state.f.dtype),
             "max_eigenvalue": eigenvalues[-1] if eigenvalues.size else jnp.zeros((), state.f.dtype),
             "num_accepted_steps": state.num_accepted_steps,
+            "checks": state.checks.as_dict(),
+            "null_space_dim": state.checks.null_space_dim,
         }
         return y, aux, stats

@@ -28,7 +28,7 @@ that under `vmap` no problem waits for another.
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Bool, Float, Scalar
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Scalar
 
 from ._eigh import symmetric_eigh
 from ._misc import safe_divide, safe_norm, safe_sqrt, usable_scale
@@ -112,9 +112,23 @@ def is_converged(spectrum: Spectrum, step_is_small: Bool[Array, ""]) -> Bool[Arr
     have no component along a flat direction (there the model is a slope, not a
     minimum), and no curvature may be negative beyond rounding (a saddle or a maximum).
     """
+    no_slope, convex = convergence_checks(spectrum)
+    return step_is_small & no_slope & convex
+
+
+def convergence_checks(spectrum: Spectrum) -> tuple[Bool[Array, ""], Bool[Array, ""]]:
+    """The two checks of `is_converged` besides the step's length: no slope along a
+    flat direction, and no negative curvature."""
     no_slope = ~jnp.any((spectrum.eigenvalues == 0) & (spectrum.coefficients != 0))
     convex = jnp.all(spectrum.eigenvalues >= 0)
-    return step_is_small & no_slope & convex
+    return no_slope, convex
+
+
+def null_space_dim(spectrum: Spectrum) -> Int[Array, ""]:
+    """The number of flat directions along which g has no component: a null space of
+    the model that is no evidence against a minimum (a gauge freedom, such as the
+    common motion of a pose graph's poses, is one)."""
+    return jnp.sum((spectrum.eigenvalues == 0) & (spectrum.coefficients == 0))
 
 
 def trust_region_step(spectrum: Spectrum, radius: Scalar) -> tuple[Float[Array, " n"], Scalar]:

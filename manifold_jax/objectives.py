@@ -196,7 +196,29 @@ def _reduce(xp, u, v, offset) -> WahbaData:
     if missing > 0:
         pad = [(0, 0)] * (t.ndim - 2) + [(0, missing), (0, 0)]
         u_reduced, t = xp.pad(u_reduced, pad), xp.pad(t, pad)
-    return WahbaData(u=u_reduced, v=t, offset=offset)
+    # Balanced: |c U − R T/c|² = |U − R T|² − (|U| − |T|)² with c² = |T|/|U| (the cross
+    # term tr(Rᵀ UᵀT) does not change). With u and v of very different sizes (u × 1e-10,
+    # say), U − R T computes the small U as a rounding error of the large T, and the
+    # chart gradient, which depends only on U·T, loses its digits; balanced, both sides
+    # are √(|U||T|) and it keeps them. The value is the same cost.
+    size_u, size_v = _frobenius(xp, u_reduced), _frobenius(xp, t)
+    usable = (size_u > 0) & (size_v > 0) & xp.isfinite(size_u) & xp.isfinite(size_v)
+    ratio = xp.sqrt(xp.where(usable, size_v, 1)) / xp.sqrt(xp.where(usable, size_u, 1))
+    if xp is jnp:
+        ratio = jax.lax.stop_gradient(ratio)  # the cost does not depend on it
+    offset = offset + xp.where(usable, (size_u - size_v) ** 2, 0)
+    return WahbaData(u=u_reduced * ratio[..., None, None], v=t / ratio[..., None, None], offset=offset)
+
+
+def _frobenius(xp, x):
+    """|x|_F over the last two axes, for any finite magnitude (scaled before squaring;
+    under JAX with a zero derivative at 0)."""
+    flat = x.reshape(*x.shape[:-2], -1)
+    if xp is jnp:
+        return scaled_norm(flat)
+    scale = np.max(np.abs(flat), axis=-1, initial=0.0)
+    scale = np.where((scale > 0) & np.isfinite(scale), scale, 1)
+    return np.linalg.norm(flat / scale[..., None], axis=-1) * scale
 
 
 def wahba_uniqueness(
