@@ -31,7 +31,6 @@ ROOT = Path(__file__).resolve().parent.parent
 # node-id prefixes for --deselect. Each entry is a known defect to remove, not an exemption.
 KNOWN_FAILING = (
     "manifold_jax/_newton.py::Newton",  # undefined fn, args, y0; >>> prompts
-    "manifold_jax/_sparse.py::EdgeSum",  # undefined i, j, wxyz_ij, start; >>> prompts
     "manifold_jax/objectives.py::wahba_data",  # undefined u, v; >>> prompts
     "manifold_jax/objectives.py::wahba_svd",  # undefined u, v, w; >>> prompts
 )
