@@ -64,6 +64,7 @@ def _run(paths: list[Path], collect: list[Path] | None = None) -> None:
         *[f"--deselect={prefix}" for prefix in skipped],
     ]  # fmt: skip
     env = dict(os.environ)
+    env.pop("PYTEST_ADDOPTS", None)  # the outer run's options (-n, say) are not the inner run's
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT / "tests"), env.get("PYTHONPATH")) if p)
     proc = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
     output = proc.stdout + proc.stderr
