@@ -10,6 +10,9 @@ initialisation (`mj.objectives.pose_graph_initialisation`, resp. `chordal_initia
     python benchmarks/coupled.py --only sphere_1000 grid_1000    # names in --data
     python benchmarks/coupled.py --only rotations_local_10000 --solvers gtsam mj
     python benchmarks/coupled.py --readme                        # the table of all recorded rows
+    python benchmarks/coupled.py --gtsam-data --solvers gtsam-own mj-sparse --rounds 2 --repeats 3
+                                 # GTSAM's own Data/ files (sphere2500.txt, ...): its InitializePose3 +
+                                 # LM against pose_graph_initialisation + sparse_minimise
 
 What is measured, per (dataset, solver), each in a FRESH Python subprocess (so that
 one solver's compilation cache or allocations do not reach another's):
@@ -83,7 +86,7 @@ def _worker(solver: str, path: Path, repeats: int) -> dict:
     jax.block_until_ready(problem["start"])
     setup = time.perf_counter() - t
 
-    runner = {"gtsam": _gtsam, "scipy": _scipy, "mj": _mj}[solver](problem)
+    runner = RUNNERS[solver](problem)
     if isinstance(runner, dict):  # skipped
         return {"dataset": path.stem, "solver": solver, **runner, "load_start": load_start, "load_end": _load()}
     base = _rss_mib()
@@ -104,7 +107,8 @@ def _worker(solver: str, path: Path, repeats: int) -> dict:
         "poses": problem["num_nodes"],
         "edges": problem["num_edges"],
         "initial_cost": float(problem["cost"](problem["start"])),
-        "cost": float(problem["cost"](out.pop("value"))),
+        "cost": float(problem["cost"](out["value"])),
+        **({"gtsam_cost": _gtsam_graph_error(problem, out["value"])} if problem.get("gtsam_file") else {}),
         **out,
         "imports_s": imports,
         "setup_s": setup,
@@ -118,6 +122,7 @@ def _worker(solver: str, path: Path, repeats: int) -> dict:
         "jax": jax.__version__,
         "devices": str(jax.devices()),
     }
+    row.pop("value", None)
     del np
     return row
 
@@ -157,6 +162,7 @@ def _problem(path: Path) -> dict:
     data = g2o.read(path)
     graph = data.graph
     start = pose_graph_initialisation(graph)
+    start.rotation.wxyz.block_until_ready()
     cost = jax.jit(lambda y: pose_graph_cost(y, graph))
     return {
         "kind": "poses",
@@ -168,6 +174,7 @@ def _problem(path: Path) -> dict:
         "cost": cost,
         "num_nodes": graph.num_nodes,
         "num_edges": int(graph.i.shape[0]),
+        "gtsam_file": _is_gtsam_file(path),
     }
 
 
@@ -216,6 +223,125 @@ def _mj(problem: dict):
         }
 
     return run
+
+
+def _mj_sparse(problem: dict):
+    """The route a user takes with a real file: `pose_graph_initialisation`, then
+    `sparse_minimise` (exact Newton steps, sparse direct factorisation). Both timed
+    together (`solve_s` is init + solve, as GTSAM's row is InitializePose3 + LM), and
+    each on its own."""
+    if problem["kind"] != "poses":
+        return {"skipped": "mj-sparse is run on the pose graphs only"}
+    import jax
+    import optimistix as optx
+
+    import manifold_jax as mj
+
+    graph = problem["graph"]
+    edges = mj.pose_graph_edges(graph)
+
+    def run():
+        t = time.perf_counter()
+        start = mj.objectives.pose_graph_initialisation(graph)
+        jax.block_until_ready(start)
+        init_s = time.perf_counter() - t
+        sol = mj.sparse_minimise(edges, start, throw=False)
+        jax.block_until_ready(sol.value)
+        return {
+            "value": sol.value,
+            "iterations": int(sol.stats["num_steps"]),
+            "accepted": int(sol.stats["num_accepted_steps"]),
+            "factorisations": int(sol.stats["num_factorisations"]),
+            "grad_norm": float(sol.stats["grad_norm"]),
+            "successful": bool(sol.result == optx.RESULTS.successful),
+            "init_s": init_s,
+            "sparse_solve_s": time.perf_counter() - t - init_s,
+        }
+
+    return run
+
+
+def _gtsam_own(problem: dict):
+    """GTSAM as its users run it on a file: `readG2o`, `InitializePose3` (with the
+    prior on the first pose its examples add), then `LevenbergMarquardtOptimizer` with
+    default parameters; both timed together (init + LM)."""
+    if problem["kind"] != "poses" or not problem.get("gtsam_file"):
+        return {"skipped": "gtsam-own is run on GTSAM's own Data/ files only"}
+    try:
+        import gtsam
+    except ImportError:
+        return {"skipped": "gtsam is not installed (pip install gtsam)"}
+    import jax.numpy as jnp
+    import numpy as np
+
+    import manifold_jax as mj
+
+    factors, _ = gtsam.readG2o(str(problem["path"]), True)
+    keys = problem["ids"].tolist()
+    with_prior = factors.clone()
+    with_prior.add(gtsam.PriorFactorPose3(keys[0], gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+
+    def run():
+        t = time.perf_counter()
+        initial = gtsam.InitializePose3.initialize(with_prior)
+        init_s = time.perf_counter() - t
+        optimizer = gtsam.LevenbergMarquardtOptimizer(with_prior, initial, gtsam.LevenbergMarquardtParams())
+        result = optimizer.optimize()
+        poses = [result.atPose3(k) for k in keys]
+        wxyz = np.stack([p.rotation().toQuaternion().coeffs() for p in poses])[:, [3, 0, 1, 2]]
+        value = mj.SE3(mj.SO3(jnp.asarray(wxyz)), jnp.asarray(np.stack([p.translation() for p in poses])))
+        return {
+            "value": value,
+            "iterations": int(optimizer.iterations()),
+            "init_s": init_s,
+            "gtsam_error": float(factors.error(result)),
+        }
+
+    return run
+
+
+def _is_gtsam_file(path: Path) -> bool:
+    try:
+        import gtsam
+    except ImportError:
+        return False
+    return Path(path).resolve().parent == Path(gtsam.findExampleDataFile("sphere2500.txt")).resolve().parent
+
+
+def _gtsam_graph_error(problem: dict, poses) -> float:
+    """GTSAM's own `graph.error` (its reader's factors, no prior) of the poses `poses`."""
+    import gtsam
+    import numpy as np
+
+    factors, _ = gtsam.readG2o(str(problem["path"]), True)
+    values = gtsam.Values()
+    wxyz, translation = np.asarray(poses.rotation.wxyz), np.asarray(poses.translation)
+    for k, key in enumerate(problem["ids"].tolist()):
+        values.insert(key, gtsam.Pose3(gtsam.Rot3.Quaternion(*wxyz[k]), translation[k]))
+    return float(factors.error(values))
+
+
+def gtsam_data_files() -> list[Path]:
+    """GTSAM's shipped 3-D pose graphs that `mj.g2o.read` reads (files it refuses: 2-D
+    graphs, landmarks, IMU data, ... are left out, counted on stderr)."""
+    import gtsam
+
+    from manifold_jax import g2o
+
+    directory = Path(gtsam.findExampleDataFile("sphere2500.txt")).parent
+    paths, refused = [], []
+    for path in sorted(directory.iterdir()):
+        if path.suffix not in (".txt", ".g2o", ".graph") or "groundtruth" in path.name:
+            continue
+        try:
+            data = g2o.read(path)
+        except ValueError:  # not a 3-D pose graph the reader takes (2-D, landmarks, IMU, ...)
+            refused.append(path.name)
+            continue
+        if int(data.graph.i.shape[0]) >= 2:
+            paths.append(path)
+    print(f"# GTSAM Data/: {len(paths)} 3-D pose graphs read; {len(refused)} other files refused", file=sys.stderr)
+    return paths
 
 
 # -- GTSAM --------------------------------------------------------------------------------------
@@ -410,6 +536,9 @@ def _block_indices(i, j):
     return rows, columns
 
 
+RUNNERS = {"gtsam": _gtsam, "gtsam-own": _gtsam_own, "scipy": _scipy, "mj": _mj, "mj-sparse": _mj_sparse}
+
+
 # ------------------------------------------------------------------------------------------
 # The driver: one subprocess per (dataset, solver), rows appended to the results file.
 # ------------------------------------------------------------------------------------------
@@ -460,7 +589,8 @@ def _spawn(solver: str, path: Path, repeats: int, timeout: float) -> dict:
 
 def _agreement(rows: list[dict]) -> None:
     """Relative cost difference to GTSAM's on the same dataset, in place."""
-    reference = {r["dataset"]: r["cost"] for r in rows if r.get("solver") == "gtsam" and "cost" in r}
+    reference = {r["dataset"]: r["cost"] for r in rows if r.get("solver") == "gtsam-own" and "cost" in r}
+    reference.update({r["dataset"]: r["cost"] for r in rows if r.get("solver") == "gtsam" and "cost" in r})
     for r in rows:
         if "cost" in r and r["dataset"] in reference:
             r["relative_to_gtsam"] = (r["cost"] - reference[r["dataset"]]) / reference[r["dataset"]]
@@ -482,7 +612,7 @@ def _fmt(x, spec=".2f") -> str:
 
 def readme_table(rows: list[dict]) -> str:
     _agreement(rows)
-    order = {"gtsam": 0, "scipy": 1, "mj": 2}
+    order = {"gtsam": 0, "gtsam-own": 1, "scipy": 2, "mj": 3, "mj-sparse": 4}
     family = lambda name: name.rsplit("_", 1)[0]
     size = lambda name: int(name.rsplit("_", 1)[1]) if name.rsplit("_", 1)[-1].isdigit() else 0
     by_key = {(r["dataset"], r["solver"]): r for r in rows}
@@ -518,7 +648,12 @@ def main():
     parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument("--data", type=Path, default=DATA)
     parser.add_argument("--only", nargs="+", default=["sphere_1000", "grid_1000", "rotations_local_10000"])
-    parser.add_argument("--solvers", nargs="+", default=["gtsam", "scipy", "mj"], choices=["gtsam", "scipy", "mj"])
+    parser.add_argument("--solvers", nargs="+", default=["gtsam", "scipy", "mj"], choices=sorted(RUNNERS))
+    parser.add_argument("--gtsam-data", nargs="*", metavar="STEM",
+                        help="GTSAM's shipped 3-D pose graphs that mj.g2o.read reads, instead of --only "
+                             "(all of them, or those of the stems named: sphere2500 pose3example)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="interleaved rounds over (dataset, solver); the best of them is summarised")
     parser.add_argument("--repeats", type=int, default=2, help="calls per solver (the first compiles)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per (dataset, solver) subprocess")
     parser.add_argument("--results", type=Path, default=DATA / "coupled.jsonl")
@@ -542,6 +677,9 @@ def main():
         directory = Path(tempfile.mkdtemp())
         paths = [datasets.sphere(directory, 5, 8, seed=0), datasets.rotations(directory, 200, seed=0)]
         results = directory / "coupled.jsonl"
+    elif args.gtsam_data is not None:
+        paths = [p for p in gtsam_data_files() if not args.gtsam_data or p.stem in args.gtsam_data]
+        results = args.results
     else:
         paths = [args.data / (name if "." in name else f"{name}{'.npz' if 'rotations' in name else '.g2o'}")
                  for name in args.only]  # fmt: skip
@@ -553,20 +691,27 @@ def main():
     commit = _git_head()
     print(f"# commit {commit}, load average at start {_load()}, {os.cpu_count()} CPUs", flush=True)
     rows = []
-    for path in paths:
-        for solver in args.solvers:
-            row = _spawn(solver, path, args.repeats, args.timeout)
-            row["commit"] = commit
-            rows.append(row)
-            with results.open("a") as f:
-                f.write(json.dumps(row, default=str) + "\n")
-            _agreement(rows)
-            brief = {k: row.get(k) for k in ("dataset", "solver", "first_s", "solve_s", "iterations", "cost",
-                                             "relative_to_gtsam", "rss_peak_mib", "load_start", "load_end",
-                                             "error", "skipped")}  # fmt: skip
-            print(json.dumps({k: v for k, v in brief.items() if v is not None}), flush=True)
+    for round_ in range(args.rounds):
+        for path in paths:
+            for solver in args.solvers:
+                row = _spawn(solver, path, args.repeats, args.timeout)
+                row["commit"] = commit
+                row["round"] = round_
+                rows.append(row)
+                with results.open("a") as f:
+                    f.write(json.dumps(row, default=str) + "\n")
+                _agreement(rows)
+                brief = {k: row.get(k) for k in ("dataset", "solver", "first_s", "solve_s", "init_s", "iterations",
+                                                 "cost", "gtsam_cost", "relative_to_gtsam", "successful",
+                                                 "rss_peak_mib", "load_start", "load_end", "error", "skipped")}  # fmt: skip
+                print(json.dumps({k: v for k, v in brief.items() if v is not None}), flush=True)
     print(f"# load average at end {_load()}", flush=True)
-    print(readme_table(rows))
+    best = {}
+    for r in rows:  # the best round per (dataset, solver): the machine may be shared
+        key = (r["dataset"], r["solver"])
+        if r.get("solve_s") is not None and (key not in best or r["solve_s"] < best[key]["solve_s"]):
+            best[key] = r
+    print(readme_table(list(best.values()) or rows))
 
 
 if __name__ == "__main__":

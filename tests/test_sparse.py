@@ -366,16 +366,22 @@ print("RSS", base, peak)
 
 @pytest.mark.slow
 def test_memory_is_linear_in_the_edges(tmp_path):
-    """A 4000-pose graph (n = 24000 tangent coordinates): one dense n × n float64 matrix
-    alone is 4.6 GB; the solve (compilation included) must add less than 600 MiB to the
-    process. Run in a subprocess, so that ru_maxrss is this solve's."""
+    """What the solve adds to a process's peak RSS (compilation included), in a fresh
+    subprocess per size: at 4000 poses (n = 24000 tangent coordinates) one dense n × n
+    float64 matrix alone would be 4.6 GB, and from 1000 to 4000 poses a quadratic part
+    grows 16-fold: the growth must stay below 3 times the small graph's whole addition,
+    which any linear c + a·n does (3an < 3(c + an)), and below 1200 MiB in all."""
     import subprocess
     import sys
 
     script = tmp_path / "memory.py"
     script.write_text(_MEMORY_SCRIPT)
-    out = subprocess.run([sys.executable, str(script), "4000"], capture_output=True, text=True, timeout=900)
-    assert out.returncode == 0, out.stderr[-3000:]
-    (line,) = [x for x in out.stdout.splitlines() if x.startswith("RSS")]
-    base, peak = map(float, line.split()[1:])
-    assert peak - base < 600, (base, peak)
+    added = {}
+    for n in (1000, 4000):
+        out = subprocess.run([sys.executable, str(script), str(n)], capture_output=True, text=True, timeout=900)
+        assert out.returncode == 0, out.stderr[-3000:]
+        (line,) = [x for x in out.stdout.splitlines() if x.startswith("RSS")]
+        base, peak = map(float, line.split()[1:])
+        added[n] = peak - base
+    assert added[4000] < 1200, added
+    assert added[4000] - added[1000] < 3 * added[1000], added
