@@ -52,6 +52,9 @@ _FLOOR_SHRINK = 0.5
 # gradient) are differences of, below which an eigenvalue of S is zero (a gauge
 # freedom) and a slope along it is rounding.
 _SCHUR_NOISE = 100.0
+# A predicted decrease below this many eps times |f| is not registered by the
+# difference of f (as `_solver._RESOLVABLE`).
+_RESOLVABLE = 100
 
 # -- the objective ------------------------------------------------------------------------
 
@@ -638,14 +641,19 @@ def _solve(edges, y0, pattern, index, max_steps, rtol, atol) -> optx.Solution:
         f_eval, g_eval, h_eval = _model(edges, pattern, index, y_eval)
         predicted = -(state.grad @ proposed + 0.5 * proposed @ _hessian_product(pattern, state.hessian, proposed))
         finite = jnp.isfinite(f_eval) & jnp.all(jnp.isfinite(g_eval)) & jnp.all(jnp.isfinite(h_eval))
-        ratio = jnp.where(predicted > 0, safe_divide(state.f - f_eval, predicted), -jnp.inf)
         # Near the minimum both decreases are below f's rounding: an uncut Newton step
         # that shrank the gradient and lowered f by the trapezoid rule counts as good
-        # (the chart solvers' rule, `AbstractChartSolver._decrease_ratio`).
+        # (the chart solvers' rule, `AbstractChartSolver._decrease_ratio`), and a
+        # predicted decrease that the difference of f cannot register (in float32 on
+        # sphere2500, every step near the end: λ then grew without bound) is measured
+        # by the trapezoid rule on the gradients, which carry it to full precision.
         shrank = safe_norm(g_eval / usable_scale(jnp.max(jnp.abs(state.grad)))) < safe_norm(
             state.grad / usable_scale(jnp.max(jnp.abs(state.grad)))
         )
         trapezoid = -0.5 * (state.grad + g_eval) @ proposed
+        resolvable = predicted > _RESOLVABLE * eps * (jnp.abs(state.f) + jnp.abs(f_eval))
+        actual = jnp.where(resolvable, state.f - f_eval, trapezoid)
+        ratio = jnp.where(predicted > 0, safe_divide(actual, predicted), -jnp.inf)
         worked = newton & (limit >= 1) & shrank & (trapezoid >= 0)
         ratio = jnp.where(worked, jnp.maximum(ratio, _NEWTON_WORKED_RATIO), ratio)
         accept = step.ok & finite & (ratio > _ACCEPT) & ~converged
