@@ -21,9 +21,13 @@ steps any problem takes, and for every evaluation in each (`docs/design.md`).
 evidence from the model at the returned point: the Newton step −H⁺g is within
 tolerance (the distance to the model's minimum, independent of the scale of f), g
 has no component along a direction of zero curvature, and no curvature is negative
-beyond rounding. A solve that stops without that evidence — its trust radius collapsed, or
-a pure step reached a saddle — ends `optimistix.RESULTS.nonlinear_divergence`,
-which `mj.minimise` reports with a message saying which (`NOT_A_MINIMUM`).
+beyond rounding (all read off the Jacobi-scaled model, `_dense_plan`), and the
+model's curvature times the tolerance is a normal float. `sol.stats["checks"]` holds each check at the
+returned point (`Checks`), and `sol.stats["null_space_dim"]` the number of flat
+directions without slope (a gauge freedom). A solve that stops without that
+evidence — its trust radius collapsed, or a pure step reached a saddle — ends
+`optimistix.RESULTS.nonlinear_divergence`, which `mj.minimise` reports with a
+message saying which (`NOT_A_MINIMUM`).
 """
 
 import abc
@@ -54,9 +58,10 @@ from ._trust_region import (
     FLAT_GRADIENT,
     Spectrum,
     condition_number,
-    is_converged,
-    model_decrease,
     convergence_checks,
+    is_converged,
+    jacobi_scaling,
+    model_decrease,
     model_spectrum,
     newton_step,
     null_space_dim,
@@ -97,13 +102,16 @@ def working_dtype(y: PyTree, f_dtype) -> jnp.dtype:
     return point if jnp.finfo(point).eps >= jnp.finfo(f_dtype).eps else jnp.dtype(f_dtype)
 
 
-def _resolved(curvatures: Array) -> Bool[Array, ""]:
-    """Whether the model's curvature is above the subnormal range by more than the
-    working precision. Below it the arithmetic has lost digits (XLA flushes subnormals
-    to zero on CPU), and a model of zeros is no evidence of a minimum: data × 1e-155
-    in float64 gives a cost of 1e-310, whose every derivative is flushed to 0."""
+def _resolved(curvatures: Array, tolerance: Scalar) -> Bool[Array, ""]:
+    """Whether a gradient the size of the largest curvature times the tolerance is a
+    normal float: then a gradient flushed to zero (XLA flushes subnormals on CPU)
+    still means a Newton step within tolerance. A model whose curvature is non-zero
+    but below that is no evidence of a minimum (an objective scaled by 1e-300: near
+    its minimum every derivative is flushed to 0). A model that is exactly zero is
+    that of a constant, whose every point is a minimum."""
     finfo = jnp.finfo(curvatures.dtype)
-    return jnp.max(jnp.abs(curvatures), initial=0.0) > finfo.tiny / finfo.eps
+    largest = jnp.max(jnp.abs(curvatures), initial=0.0)
+    return (largest == 0) | (largest * tolerance >= finfo.tiny)
 
 
 class Checks(eqx.Module):
@@ -114,11 +122,14 @@ class Checks(eqx.Module):
     - `at_rounding_floor`: it is, by the rounding-floor rule (`_at_rounding_floor`);
     - `no_slope`: g has no component along a direction of zero curvature;
     - `convex`: no curvature is negative beyond rounding;
-    - `resolved`: the model's curvature is above the subnormal range (`_resolved`);
-    - `null_space_dim`: the number of flat directions without slope, which are no
-      evidence against a minimum (a gauge freedom: 6 for a pose graph without an
-      anchor, 3 for rotation averaging); −1 on the operator path, which does not
-      count them.
+    - `resolved`: the model's curvature times the tolerance is a normal float, or
+      the model is exactly zero (`_resolved`);
+    - `null_space_dim`: the number of flat directions (curvature at the rounding level
+      of the largest) without slope, which are no evidence against a minimum: a gauge
+      freedom, up to 6 for a pose graph without an anchor and 3 for rotation
+      averaging (the chart's own curvature along a symmetry can lift some of its
+      directions above rounding, and those are solved for); −1 on the operator
+      path, which does not count them.
     """
 
     step_small: Bool[Array, ""]
@@ -173,6 +184,7 @@ class ChartSolverState(eqx.Module):
     result: optx.RESULTS
     num_accepted_steps: Int[Array, ""]
     checks: Checks
+    step_length: Scalar
 
 
 class _Plan(eqx.Module):
@@ -185,6 +197,8 @@ class _Plan(eqx.Module):
     predicted_decrease: Scalar
     finite: Bool[Array, ""]
     checks: Checks
+    # |p̃|, the step's length in the coordinates the radius bounds it in.
+    step_length: Scalar
 
 
 class AbstractChartSolver(optx.AbstractIterativeSolver):
@@ -221,7 +235,9 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         self, grad: Float[Array, " n"], hessian: Float[Array, "n n"], spectrum: Spectrum, radius: Scalar
     ) -> tuple[Float[Array, " n"], Bool[Array, ""]]:
         """The next step from the model, and whether it is the model's own minimiser
-        (not shortened by the radius or damping)."""
+        (not shortened by the radius or damping). The model is given in Jacobi-scaled
+        coordinates (`_trust_region.jacobi_scaling`; `spectrum` is that of the scaled
+        `hessian`), the step is returned in them, and the radius bounds it there."""
 
     @abc.abstractmethod
     def next_radius(self, radius: Scalar, step_norm: Scalar, ratio: Scalar) -> Scalar:
@@ -262,6 +278,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             result=optx.RESULTS.successful,
             num_accepted_steps=jnp.array(0),
             checks=Checks.none(),
+            step_length=zero,
         )
 
     def _decrease_ratio(self, state: ChartSolverState, f_eval, grad_eval, finite) -> Scalar:
@@ -321,24 +338,35 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
 
     def _dense_plan(self, fn, y, args, options, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
         """Steps 2–3 from the dense model: diagonalise H once and read off the Newton
-        step, the evidence of a minimum and the trust-region step."""
+        step, the evidence of a minimum and the trust-region step, all in Jacobi-scaled
+        coordinates, so that a chart whose coordinates are curved on very different
+        scales (a pose's rotation about a far-off origin) is judged by the problem's own
+        conditioning."""
         del fn, args, options
-        spectrum = model_spectrum(grad, hessian, 1 + self.norm(y))
-        newton_norm = self.norm(newton_step(spectrum))
+        # In Jacobi-scaled coordinates p = d ⊙ p̃ (`jacobi_scaling`): the model, its
+        # evidence and the step; `propose` works in them too, and its step is mapped back.
+        d = jacobi_scaling(hessian)
+        scaled_grad, scaled_hessian = d * grad, d[:, None] * hessian * d[None, :]
+        spectrum = model_spectrum(scaled_grad, scaled_hessian, 1 + self.norm(y))
+        newton_norm = self.norm(d * newton_step(spectrum))
         at_floor = self._at_rounding_floor(
             y, condition_number(spectrum), newton_norm, state.newton_norm, dtype, tolerance
         )
         step_small = (newton_norm <= tolerance) | at_floor
-        resolved = _resolved(hessian)
+        resolved = _resolved(hessian, tolerance)
         converged = is_converged(spectrum, step_small) & resolved
         no_slope, convex = convergence_checks(spectrum)
-        checks = Checks(step_small, at_floor & (newton_norm > tolerance), no_slope, convex, resolved, null_space_dim(spectrum))
-        proposed, is_newton = self.propose(grad, hessian, spectrum, radius)
+        checks = Checks(
+            step_small, at_floor & (newton_norm > tolerance), no_slope, convex, resolved, null_space_dim(spectrum)
+        )
+        proposed, is_newton = self.propose(scaled_grad, scaled_hessian, spectrum, radius)
+        length = safe_norm(proposed)
+        proposed = d * proposed
         if not self.always_accept:
             limit = step_limit(y, proposed)
-            proposed, is_newton = proposed * limit, is_newton & (limit >= 1)
+            proposed, is_newton, length = proposed * limit, is_newton & (limit >= 1), length * limit
         decrease = model_decrease(grad, hessian, proposed)
-        return _Plan(converged, newton_norm, proposed, is_newton, decrease, jnp.array(True), checks)
+        return _Plan(converged, newton_norm, proposed, is_newton, decrease, jnp.array(True), checks, length)
 
     def _operator_plan(self, fn, y, args, options, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
         """Steps 2–3 from products H·v only (`_steihaug.py`), with the dense path's
@@ -388,7 +416,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             condition = jnp.where(jnp.isfinite(smallest_positive), condition, 1)
             at_floor = self._at_rounding_floor(y, condition, newton_norm, state.newton_norm, dtype, tolerance)
             step_small = (newton_norm <= tolerance) | at_floor
-            resolved = _resolved(largest)
+            resolved = _resolved(largest, tolerance)
             converged = convex & step_small & resolved
             floor_only = at_floor & (newton_norm > tolerance)
             checks = Checks(step_small, floor_only, jnp.array(True), convex, resolved, jnp.array(-1))
@@ -415,7 +443,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         proposed, is_newton = proposed * limit, is_newton & (limit >= 1)
         decrease = -(limit * grad_dot_step + 0.5 * limit**2 * curvature)
         finite = jnp.all(jnp.isfinite(blocks)) & jnp.all(jnp.isfinite(result.step)) & jnp.isfinite(decrease)
-        return _Plan(converged, newton_norm, proposed, is_newton, decrease, finite, checks)
+        return _Plan(converged, newton_norm, proposed, is_newton, decrease, finite, checks, safe_norm(proposed))
 
     def _accept(self, state: ChartSolverState, f_eval, grad_eval, finite) -> tuple[Bool[Array, ""], Scalar]:
         """Step 1: whether `y_eval` is taken, and the radius after the step to it."""
@@ -424,9 +452,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             accept = jnp.array(True)
         else:
             accept = state.first_step | (finite & (ratio > self.accept_cutoff))
-        radius = jnp.where(
-            state.first_step, state.radius, self.next_radius(state.radius, safe_norm(state.proposed), ratio)
-        )
+        radius = jnp.where(state.first_step, state.radius, self.next_radius(state.radius, state.step_length, ratio))
         return accept, radius
 
     def _stop(
@@ -486,6 +512,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             result=result,
             num_accepted_steps=state.num_accepted_steps + accept.astype(int),
             checks=plan.checks,
+            step_length=jnp.where(model_finite, plan.step_length, 0),
         )
         return y, new_state, aux
 

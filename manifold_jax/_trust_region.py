@@ -83,6 +83,23 @@ def model_spectrum(grad: Float[Array, " n"], hessian: Float[Array, "n n"], lengt
     return Spectrum(eigenvalues, eigenvectors, coefficients, scale)
 
 
+def jacobi_scaling(hessian: Float[Array, "n n"]) -> Float[Array, " n"]:
+    """d with dᵢ = √(h̄/Hᵢᵢ), h̄ = maxᵢ Hᵢᵢ: in the coordinates p = d ⊙ p̃ the model's
+    Hessian d Hᵢⱼ d has the constant diagonal h̄ (Jacobi scaling, as Ceres scales its
+    trust regions). A chart whose coordinates are curved on very different scales
+    (a pose's rotation about a world origin far from the data, which couples it to
+    the translation) has cond(H) beyond 1/eps, while the scaled Hessian's is that of
+    the problem itself; its eigendecomposition, flat directions and rounding floor
+    are then those of the problem, not of where the origin happens to be.
+    dᵢ ∈ [1, 1/√eps]; 1 where Hᵢᵢ is not positive and finite."""
+    eps = jnp.finfo(hessian.dtype).eps
+    diagonal = jnp.diagonal(hessian)
+    largest = jnp.max(jnp.where(jnp.isfinite(diagonal), diagonal, 0), initial=0.0)
+    usable = jnp.isfinite(diagonal) & (diagonal > eps * largest) & (largest > 0)
+    ratio = safe_divide(largest, diagonal, where=usable)
+    return jnp.where(usable, jnp.sqrt(jnp.clip(ratio, 1, 1 / eps)), 1).astype(hessian.dtype)
+
+
 def model_decrease(grad: Float[Array, " n"], hessian: Float[Array, "n n"], step: Float[Array, " n"]) -> Scalar:
     """m(0) − m(p) = −(gᵀp + ½pᵀHp): the decrease the quadratic model predicts."""
     return -(grad @ step + 0.5 * step @ (hessian @ step))

@@ -203,6 +203,18 @@ def _reduce(xp, u, v, offset) -> WahbaData:
     # are √(|U||T|) and it keeps them. The value is the same cost.
     size_u, size_v = _frobenius(xp, u_reduced), _frobenius(xp, t)
     usable = (size_u > 0) & (size_v > 0) & xp.isfinite(size_u) & xp.isfinite(size_v)
+    # The part of the cost that depends on R is at most 2|U||T|: below the smallest
+    # normal float over eps, its rounding (and under XLA, which flushes subnormals, its
+    # every derivative) is lost, and no solve can find or certify the minimiser.
+    finfo = np.finfo(np.dtype(u_reduced.dtype))
+    floor = finfo.tiny / finfo.eps
+    below = usable & (size_u < xp.where(usable, floor / xp.where(usable, size_v, 1), 0))
+    message = (
+        "the data are too small for the cost to be resolved in this precision (Σ w|u||v| below "
+        "the smallest normal float over eps); scale u, v or the weights by a positive factor, "
+        "which does not change the rotation"
+    )
+    size_u = _refuse(xp, size_u, below, message)
     ratio = xp.sqrt(xp.where(usable, size_v, 1)) / xp.sqrt(xp.where(usable, size_u, 1))
     if xp is jnp:
         ratio = jax.lax.stop_gradient(ratio)  # the cost does not depend on it
