@@ -38,8 +38,9 @@ _NOT_A_MINIMUM_MESSAGE = (
     "manifold_jax: the solve stopped at a point that is not shown to be a minimum: the "
     "trust radius collapsed before the gradient was small (an objective that is "
     "non-finite or discontinuous near the point, or a tolerance below its rounding "
-    "level), or a pure Newton step converged to a saddle or a maximum. sol.stats "
-    "grad_norm and min_eigenvalue describe the point; pass throw=False to inspect it."
+    "level), or a pure Newton step converged to a saddle or a maximum. With "
+    "throw=False, sol.stats['checks'] says which check of a minimum failed, and "
+    "grad_norm and min_eigenvalue describe the point."
 )
 
 
@@ -69,7 +70,7 @@ def _minimise(fn, y0, args, solver, max_steps, throw, adjoint, has_aux, options,
     built while this is traced, so an eager call pays for them once per objective and
     input shapes, and a compressed solve ends with the user's objective itself: its
     value is the one reported, and a disagreement with the compressed value (which an
-    exact compression never gives) withdraws `successful`."""
+    exact compression never gives) withdraws `successful`; any other outcome is kept."""
     compressed = None
     if compress is not False and not has_aux:
         compressed = _compressed.compress(fn, y0, args, tangent_dim(y0), force=compress is True)
@@ -83,9 +84,12 @@ def _minimise(fn, y0, args, solver, max_steps, throw, adjoint, has_aux, options,
         compressed_fn, solver, y0, compressed_args, options, max_steps=max_steps, adjoint=adjoint, throw=False
     )
     value, agrees = _compressed.agreement(fn, args, sol.value, compressed_args, sol.stats["value"])
+    # Only a success needs the evidence: a solve that already failed (a NaN start is
+    # `nonfinite`) keeps its own reason.
+    disagrees = jnp.logical_not(agrees) & (sol.result == optx.RESULTS.successful)
     if throw:
-        sol = eqx.error_if(sol, jnp.logical_not(agrees), _DISAGREES_MESSAGE)
-    result = optx.RESULTS.where(agrees, sol.result, NOT_A_MINIMUM)
+        sol = eqx.error_if(sol, disagrees, _DISAGREES_MESSAGE)
+    result = optx.RESULTS.where(disagrees, NOT_A_MINIMUM, sol.result)
     sol = eqx.tree_at(lambda s: (s.result, s.stats), sol, (result, {**sol.stats, "value": value}))
     return _raise(sol, throw)
 
