@@ -88,8 +88,16 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
         (with the step at the boundary) `high_constant` times the radius.
 
     ```python
-    >>> sol = mj.minimise(fn, mj.SO3.identity(), args, solver=mj.Newton())
-    >>> optx.minimise(fn, mj.Newton(), y0, args, adjoint=mj.ImplicitAdjoint())
+    import jax.numpy as jnp
+    import optimistix as optx
+    import manifold_jax as mj
+
+    # The rotation that takes the axes e_x, e_y, e_z onto e_z, e_y, e_x.
+    fn = lambda r, v: jnp.sum((r.apply(v) - v[::-1]) ** 2)
+    y0, args = mj.SO3.identity(), jnp.eye(3)
+    sol = mj.minimise(fn, y0, args, solver=mj.Newton())
+    # The same solver through optimistix's own entry point.
+    sol = optx.minimise(fn, mj.Newton(), y0, args, adjoint=mj.ImplicitAdjoint())
     ```
     """
 

@@ -152,8 +152,15 @@ def wahba_data(
     solver returns one of them, depending on its path: `wahba_uniqueness` tells.
 
     ```python
-    >>> data = wahba_data(u, v)              # u, v of shape (n, 3)
-    >>> sol = mj.minimise(wahba_cost, mj.SO3.identity(), data)
+    import jax
+    import jax.numpy as jnp
+    import manifold_jax as mj
+    from manifold_jax.objectives import wahba_cost, wahba_data
+
+    v = jax.random.normal(jax.random.key(0), (20, 3))                # shape (n, 3)
+    u = mj.SO3.exp(jnp.array([0.1, 0.2, 0.3])).apply(v)
+    data = wahba_data(u, v)
+    sol = mj.minimise(wahba_cost, mj.SO3.identity(), data)
     ```
     """
     xp = _namespace(u, v, weights)
@@ -308,8 +315,14 @@ def wahba_svd(
     of the minimisers.
 
     ```python
-    >>> rotation = mj.objectives.wahba_svd(u, v)       # u, v of shape (n, 3)
-    >>> rotations = mj.objectives.wahba_svd(u, v, w)   # (batch, n, 3), (batch, n)
+    import jax
+    import manifold_jax as mj
+
+    u, v = jax.random.normal(jax.random.key(0), (2, 20, 3))          # each (n, 3)
+    rotation = mj.objectives.wahba_svd(u, v)
+    U, V = jax.random.normal(jax.random.key(1), (2, 8, 20, 3))       # (batch, n, 3)
+    w = jax.random.uniform(jax.random.key(2), (8, 20))               # (batch, n)
+    rotations = mj.objectives.wahba_svd(U, V, w)
     ```
     """
     xp = _namespace(u, v, weights)

@@ -27,13 +27,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# Docstring fences that still fail, in files being rewritten at the time of writing;
-# node-id prefixes for --deselect. Each entry is a known defect to remove, not an exemption.
-KNOWN_FAILING = (
-    "manifold_jax/_newton.py::Newton",  # undefined fn, args, y0; >>> prompts
-    "manifold_jax/objectives.py::wahba_data",  # undefined u, v; >>> prompts
-    "manifold_jax/objectives.py::wahba_svd",  # undefined u, v, w; >>> prompts
-)
+# Docstring fences known to fail, as node-id prefixes for --deselect (none today). An
+# entry is a known defect to remove, not an exemption.
+KNOWN_FAILING: tuple[str, ...] = ()
 
 _FENCE = re.compile(r"^\s*```(?:python|python3|py)\s*$", re.MULTILINE)
 
