@@ -11,7 +11,10 @@ import os
 # them: LLVM's cheaper optimisation level compiles a quarter faster here and changes
 # nothing the tests check (the code generated computes the same operations). Set
 # before the backend starts; subprocesses (the CLI, the sharding test) inherit it.
+# Tests that measure a user's process (its peak memory: unoptimised code holds more)
+# start it with `USER_ENVIRONMENT`, the environment as it was before.
 _FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+USER_ENVIRONMENT = dict(os.environ)
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 
 import jax  # noqa: E402

@@ -257,7 +257,6 @@ def test_a_200_pose_graph_outside_jit_stays_small():
     is that of the solve, not of an analysis (which a graph-sized point never enters)."""
     script = textwrap.dedent(
         """
-        import resource
         import jax, jax.numpy as jnp, numpy as np
         jax.config.update("jax_enable_x64", True)
         import manifold_jax as mj
@@ -273,9 +272,16 @@ def test_a_200_pose_graph_outside_jit_stays_small():
         graph = PoseGraph(i, j, mj.SE3(ri.inverse() @ rj, ri.inverse().apply(t[j] - t[i])), None, num_nodes=k)
         sol = mj.minimise(pose_graph_cost, pose_graph_initialisation(graph), graph, max_steps=2, throw=False)
         jax.block_until_ready(sol.value)
-        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+        # This process's own peak (VmHWM): getrusage's ru_maxrss keeps the parent's
+        # high-water mark across the fork and exec that started it (a large pytest).
+        with open("/proc/self/status") as status:
+            print(next(line.split()[1] for line in status if line.startswith("VmHWM")))
         """
     )
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600, check=True)
+    from conftest import USER_ENVIRONMENT
+
+    out = subprocess.run(
+        [sys.executable, "-c", script], env=USER_ENVIRONMENT, capture_output=True, text=True, timeout=600, check=True
+    )
     peak_kib = int(out.stdout.split()[-1])
     assert peak_kib < 1.5 * 2**20, f"peak RSS {peak_kib / 2**20:.2f} GiB"

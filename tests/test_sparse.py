@@ -335,7 +335,7 @@ def eqx_is_float(x) -> bool:
 
 
 _MEMORY_SCRIPT = """
-import resource, sys
+import sys
 import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
@@ -343,6 +343,12 @@ import numpy as np
 import manifold_jax as mj
 from manifold_jax._coupled import PoseGraph
 from manifold_jax._sparse import pose_graph_edges, sparse_minimise
+
+def peak_rss_mib():
+    # This process's own peak (VmHWM): getrusage's ru_maxrss keeps the parent's
+    # high-water mark across the fork and exec that started it (a large pytest).
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith("VmHWM")) / 1024
 
 n = int(sys.argv[1])
 rng = np.random.default_rng(0)
@@ -356,11 +362,10 @@ measured = (take(i).inverse() @ take(j)).retract(0.01 * jax.random.normal(k[2], 
 graph = PoseGraph(i, j, measured, None, num_nodes=n)
 start = truth.retract(0.01 * jax.random.normal(jax.random.PRNGKey(1), (n, 6)))
 jax.block_until_ready(start)
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+base = peak_rss_mib()
 sol = sparse_minimise(pose_graph_edges(graph), start, max_steps=8, throw=False)
 jax.block_until_ready(sol.value)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-print("RSS", base, peak)
+print("RSS", base, peak_rss_mib())
 """
 
 
@@ -374,11 +379,15 @@ def test_memory_is_linear_in_the_edges(tmp_path):
     import subprocess
     import sys
 
+    from conftest import USER_ENVIRONMENT
+
     script = tmp_path / "memory.py"
     script.write_text(_MEMORY_SCRIPT)
     added = {}
     for n in (1000, 4000):
-        out = subprocess.run([sys.executable, str(script), str(n)], capture_output=True, text=True, timeout=900)
+        out = subprocess.run(
+            [sys.executable, str(script), str(n)], env=USER_ENVIRONMENT, capture_output=True, text=True, timeout=900
+        )
         assert out.returncode == 0, out.stderr[-3000:]
         (line,) = [x for x in out.stdout.splitlines() if x.startswith("RSS")]
         base, peak = map(float, line.split()[1:])
