@@ -37,9 +37,14 @@ def main():
         q = jnp.einsum("nij,nkj->nki", rotation, p) + 5 * jnp.asarray(rng.standard_normal((NUM, 1, 3)))
         pairs = (p, q + 0.05 * jnp.asarray(rng.standard_normal(q.shape)))
         t0 = mj.SE3.identity((NUM,), dtype=jnp.float64)
-        for family, fn, y0, args, dim in (("SO(3) Wahba", wahba_direct, r0, (u, v), 3), ("SE(3) p2p", se3_cost, t0, pairs, 6)):
+        for family, fn, y0, args, dim in (
+            ("SO(3) Wahba", wahba_direct, r0, (u, v), 3),
+            ("SE(3) p2p", se3_cost, t0, pairs, 6),
+        ):
             for flag in (True, False):
-                solve = jax.jit(lambda y, a, fn=fn, flag=flag: mj.batch_minimise(fn, y, a, compress=flag).stats["num_steps"])
+                solve = jax.jit(
+                    lambda y, a, fn=fn, flag=flag: mj.batch_minimise(fn, y, a, compress=flag).stats["num_steps"]
+                )
                 calls[(family, n, flag)] = (solve, (y0, args))
             one = (y0[0], jax.tree.map(lambda x: x[0], args))
             chosen[(family, n)] = _compress.decide(fn, *one, dim)

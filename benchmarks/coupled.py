@@ -649,11 +649,19 @@ def main():
     parser.add_argument("--data", type=Path, default=DATA)
     parser.add_argument("--only", nargs="+", default=["sphere_1000", "grid_1000", "rotations_local_10000"])
     parser.add_argument("--solvers", nargs="+", default=["gtsam", "scipy", "mj"], choices=sorted(RUNNERS))
-    parser.add_argument("--gtsam-data", nargs="*", metavar="STEM",
-                        help="GTSAM's shipped 3-D pose graphs that mj.g2o.read reads, instead of --only "
-                             "(all of them, or those of the stems named: sphere2500 pose3example)")
-    parser.add_argument("--rounds", type=int, default=1,
-                        help="interleaved rounds over (dataset, solver); the best of them is summarised")
+    parser.add_argument(
+        "--gtsam-data",
+        nargs="*",
+        metavar="STEM",
+        help="GTSAM's shipped 3-D pose graphs that mj.g2o.read reads, instead of --only "
+        "(all of them, or those of the stems named: sphere2500 pose3example)",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="interleaved rounds over (dataset, solver); the best of them is summarised",
+    )
     parser.add_argument("--repeats", type=int, default=2, help="calls per solver (the first compiles)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per (dataset, solver) subprocess")
     parser.add_argument("--results", type=Path, default=DATA / "coupled.jsonl")

@@ -30,7 +30,7 @@ def main():
         grad = jnp.asarray(rng.normal(size=(batch, n)))
         methods = {
             "symmetric_eigh": (lambda g, h: symmetric_eigh(h)[0]),
-            "spectrum + trust-region step": (lambda g, h: trust_region_step(model_spectrum(g, h), 1.0)[0]),
+            "spectrum + trust-region step": (lambda g, h: trust_region_step(model_spectrum(g, h), jnp.asarray(1.0))[0]),
             "LAPACK eigh": (lambda g, h: jnp.linalg.eigh(h)[0]),
             "Cholesky solve": (lambda g, h: jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h), g)),
         }
@@ -45,7 +45,10 @@ def main():
                 start = time.perf_counter()
                 compiled(grad, hessian).block_until_ready()
                 best = min(best, time.perf_counter() - start)
-            print(f"n = {n}  {name:30s} {best / batch * 1e6:8.3f} µs/problem   compile {compile_seconds:5.2f} s", flush=True)
+            print(
+                f"n = {n}  {name:30s} {best / batch * 1e6:8.3f} µs/problem   compile {compile_seconds:5.2f} s",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -25,13 +25,13 @@ from ._multistart import multistart as multistart
 from ._newton import Newton as Newton
 from ._se3 import SE3 as SE3
 from ._so3 import SO3 as SO3
+from ._solver import AbstractChartSolver as AbstractChartSolver
 from ._sparse import (
     EdgeSum as EdgeSum,
     pose_graph_edges as pose_graph_edges,
     rotation_averaging_edges as rotation_averaging_edges,
     sparse_minimise as sparse_minimise,
 )
-from ._solver import AbstractChartSolver as AbstractChartSolver
 from ._sphere import S2 as S2
 from ._tangent import (
     apply_updates as apply_updates,

@@ -1105,17 +1105,17 @@ def fold_terms(terms: dict, m: int) -> dict:
     return {k: _fold(t, m, k) for k, t in terms.items()}
 
 
-def evaluate(coefficients: dict, x0, x):
+def evaluate(coefficients: dict, x0, x) -> jax.Array:
     """Σₖ Σ_α cₖ,α (x − x₀)^α over the symmetric monomials α of each degree k."""
     delta = x - x0
     monomials = _monomial_values(delta, delta.size, max(coefficients))
-    return sum(jnp.sum(c * monomials[k]) for k, c in coefficients.items())
+    return jnp.asarray(sum(jnp.sum(c * monomials[k]) for k, c in coefficients.items()))
 
 
 class _Compressed(eqx.Module):
     """The compressed objective fn(y, (coefficients, x0)): the polynomial at y's leaves."""
 
-    def __call__(self, y, data):
+    def __call__(self, y, data) -> jax.Array:
         coefficients, x0 = data
         leaves, _, _ = _float_leaves(y)
         x = jnp.concatenate([jnp.ravel(leaf).astype(x0.dtype) for leaf in leaves])

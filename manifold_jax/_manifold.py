@@ -15,6 +15,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, Float, PyTree
 
 
@@ -116,7 +117,7 @@ class AbstractManifold(eqx.Module):
         point's fields, printed as arrays, for a single concrete one."""
         leaves = jax.tree.leaves(self)
         dtype = jnp.result_type(*leaves).name if leaves else "none"
-        if self.batch_shape or any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+        if self.batch_shape or any(isinstance(leaf, Tracer) for leaf in leaves):
             return f"{type(self).__name__}(batch_shape={self.batch_shape}, dtype={dtype})"
         fields = [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)]
         return f"{type(self).__name__}(" + ", ".join(f"{name}={_short(value)}" for name, value in fields) + ")"

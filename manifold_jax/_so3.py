@@ -7,6 +7,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from . import _quaternion as quaternion
@@ -227,7 +228,7 @@ class SO3(AbstractManifold):
             w = jnp.asarray(weights).astype(dtype)
             if w.shape != self.batch_shape:
                 raise ValueError(f"SO3.mean: weights must have shape {self.batch_shape} (the batch); got {w.shape}.")
-            if not isinstance(w, jax.core.Tracer):
+            if not isinstance(w, Tracer):
                 x = np.asarray(w)
                 if not (np.all(np.isfinite(x)) and np.all(x >= 0) and x.sum() > 0):
                     raise ValueError("SO3.mean: weights must be finite and non-negative, and not all zero.")
@@ -246,7 +247,7 @@ class SO3(AbstractManifold):
         """As every point's (batch shape and dtype for a batch), and for a single
         concrete rotation its `wxyz` and its angle in radians and degrees."""
         text = super().__repr__()
-        if self.batch_shape or isinstance(self.wxyz, jax.core.Tracer):
+        if self.batch_shape or isinstance(self.wxyz, Tracer):
             return text
         angle = float(jnp.linalg.norm(quaternion.log(self.wxyz)))
         return f"{text[:-1]}, angle={angle:.6g} rad = {np.degrees(angle):.6g}°)"

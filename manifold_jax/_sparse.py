@@ -128,7 +128,9 @@ class EdgeSum(eqx.Module):
         m = i.shape[0]
         for leaf in jax.tree.leaves(data):
             if jnp.ndim(leaf) < 1 or jnp.shape(leaf)[0] != m:
-                raise ValueError(f"EdgeSum: every leaf of `data` must have leading axis m = {m}; got {jnp.shape(leaf)}.")
+                raise ValueError(
+                    f"EdgeSum: every leaf of `data` must have leading axis m = {m}; got {jnp.shape(leaf)}."
+                )
         concrete = not isinstance(i, Tracer) and not isinstance(j, Tracer)
         if num_nodes is None:
             if not concrete:
@@ -393,7 +395,9 @@ def _factorise(data, grad, c_positions, c_rows, c_indptr, b_positions, b_rows, b
     try:
         # No pivoting off the diagonal (a threshold of 0) and a symmetric ordering: the
         # diagonal of U is then the pivots of C's LDLᵀ, all positive iff C is PD.
-        lu = scipy.sparse.linalg.splu(c, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        lu = scipy.sparse.linalg.splu(
+            c, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+        )
     except RuntimeError:  # exactly singular
         return fail
     pivots = lu.U.diagonal()

@@ -49,7 +49,6 @@ from ._manifold import (
     tangent_dtype,
 )
 
-
 _BRIDGE = (
     "Give the optimiser tangents, never points: state = tx.init(mj.zero_tangent(params)); "
     "updates, state = tx.update(mj.tangent_grad(loss)(params, ...), state, mj.zero_tangent(params)); "
@@ -77,8 +76,7 @@ def _flat(params: PyTree, tangent: PyTree) -> Array:
         pieces = treedef.flatten_up_to(tangent)
     except (ValueError, TypeError) as error:
         raise ValueError(
-            f"the updates do not have the structure of mj.zero_tangent(params) ({error}); "
-            f"{_BRIDGE}"
+            f"the updates do not have the structure of mj.zero_tangent(params) ({error}); {_BRIDGE}"
         ) from None
     for leaf, piece in zip(points, pieces):
         if is_point(piece):

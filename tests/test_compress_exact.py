@@ -19,6 +19,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 from hypothesis import given, settings, strategies as st
+from jax.extend.core import Primitive
 
 import manifold_jax as mj
 from manifold_jax import _compress
@@ -244,7 +245,7 @@ def test_every_primitive_the_interpreter_names_exists_in_this_jax():
     for module in list(sys.modules.values()):
         if getattr(module, "__name__", "").startswith("jax"):
             for value in list(vars(module).values()):
-                if isinstance(value, jax.extend.core.Primitive):
+                if isinstance(value, Primitive):
                     names.add(value.name)
     used = set(_compress._LINEAR) | set(_compress._BILINEAR) | set(_compress._CALLS) | {"integer_pow", "square"}
     missing = used - names

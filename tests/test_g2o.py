@@ -147,7 +147,10 @@ MALFORMED = [
         r"line 3: expected a finite number for information entry 21",
     ),
     ([vertex(0), vertex(0)], r"line 2: vertex id 0 is defined twice \(first on line 1\)"),
-    ([vertex(0), vertex(1), edge(0, 7)], r"line 3: expected a vertex id defined by a VERTEX_SE3:QUAT or VERTEX3 line, got 7"),
+    (
+        [vertex(0), vertex(1), edge(0, 7)],
+        r"line 3: expected a vertex id defined by a VERTEX_SE3:QUAT or VERTEX3 line, got 7",
+    ),
     ([vertex(0), edge(0, 0)], r"line 2: expected an edge between two vertices, got vertex 0 to itself"),
     ([vertex(0, "0 0 0 0 0 0 0")], r"line 1: expected a nonzero quaternion"),
     (
@@ -155,7 +158,10 @@ MALFORMED = [
         r"line 3: expected a positive-definite",
     ),
     ([vertex(0), vertex(1), edge(0, 1, info=" ".join(["0"] * 21))], r"line 3: expected a positive-definite"),
-    (["# only a comment", ""], r"the file: expected at least one VERTEX_SE3:QUAT, EDGE_SE3:QUAT, VERTEX3 or EDGE3 line"),
+    (
+        ["# only a comment", ""],
+        r"the file: expected at least one VERTEX_SE3:QUAT, EDGE_SE3:QUAT, VERTEX3 or EDGE3 line",
+    ),
     ([vertex(0), "FIX 0"], r"line 2: expected a VERTEX_SE3:QUAT, EDGE_SE3:QUAT, VERTEX3 or EDGE3 line, got tag 'FIX'"),
     ([vertex(0), "VERTEX_SE2 1 0 0 0"], r"line 2: .*got tag 'VERTEX_SE2'"),
 ]

@@ -217,7 +217,9 @@ def test_exp_of_any_finite_rotation_vector(dtype, data):
     if theta < 1e3:
         expected = Rotation.from_rotvec(scaled.astype(np.float64)).as_quat(scalar_first=True)
         sign = 1 if np.dot(expected, np.asarray(ours, np.float64)) >= 0 else -1
-        np.testing.assert_allclose(np.asarray(ours, np.float64), sign * expected, atol=32 * _EPS[dtype] * max(1, theta))
+        np.testing.assert_allclose(
+            np.asarray(ours, np.float64), sign * expected, atol=float(32 * _EPS[dtype] * max(1, theta))
+        )
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -240,8 +242,8 @@ def test_exp_of_the_largest_axis_aligned_angles(dtype):
 def test_scalar_first_must_be_a_bool(flag):
     with pytest.raises(ValueError, match=r"^SO3.from_quaternion: scalar_first must be True or False"):
         mj.SO3.from_quaternion(np.array([1.0, 0.0, 0.0, 0.0]), scalar_first=flag)
-    for ok in (True, False, np.bool_(False)):
-        mj.SO3.from_quaternion(np.array([1.0, 0.0, 0.0, 0.0]), scalar_first=ok)
+    for ok in (True, False, np.bool_(False)):  # NumPy's bool too, which a type checker refuses
+        mj.SO3.from_quaternion(np.array([1.0, 0.0, 0.0, 0.0]), scalar_first=ok)  # pyright: ignore[reportArgumentType]
 
 
 # -- dtype= of the constructors -------------------------------------------------------

@@ -3,6 +3,7 @@ gradient and block-sparse Hessian against the dense chart Hessian of
 `mj.value_grad_hessian` on small random graphs, and its solve against `mj.minimise`
 (dense and operator paths) and GTSAM's Levenberg–Marquardt."""
 
+import equinox as eqx
 import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
@@ -35,7 +36,8 @@ def random_graph(seed: int, num_nodes: int, extra: int):
     j = list(order[1:])
     for _ in range(extra):
         a, b = rng.choice(num_nodes, 2, replace=False)
-        i.append(a), j.append(b)
+        i.append(a)
+        j.append(b)
     flip = rng.random(len(i)) < 0.5
     i, j = np.array(i), np.array(j)
     return np.where(flip, j, i), np.where(flip, i, j), rng
@@ -105,7 +107,9 @@ def test_pose_graph_sparse_hessian_is_the_dense_chart_hessian(seed, num_nodes, e
 def test_rotation_graph_sparse_hessian_is_the_dense_chart_hessian(seed, num_nodes, extra, kind):
     graph, start = random_rotation_graph(seed, num_nodes, extra)
     f, g, (rows, columns, values) = chart_model(rotation_averaging_edges(graph, kind=kind), start)
-    f_dense, g_dense, h_dense = mj.value_grad_hessian(lambda y, a: rotation_averaging_cost(y, a, kind=kind), start, graph)
+    f_dense, g_dense, h_dense = mj.value_grad_hessian(
+        lambda y, a: rotation_averaging_cost(y, a, kind=kind), start, graph
+    )
     np.testing.assert_allclose(f, f_dense, rtol=1e-12)
     np.testing.assert_allclose(g, g_dense, rtol=1e-10, atol=1e-10 * np.abs(g_dense).max())
     np.testing.assert_allclose(
@@ -296,7 +300,7 @@ def test_no_evidence_no_success():
     unbounded = EdgeSum(lambda a, b, _: -jnp.sum((a - b) ** 2) + 0.1 * jnp.sum(a**2), [0, 1], [1, 2], None)
     sol = sparse_minimise(unbounded, jnp.asarray(np.random.default_rng(1).standard_normal((3, 2))), throw=False)
     assert sol.result != optx.RESULTS.successful
-    with pytest.raises(Exception):
+    with pytest.raises(eqx.EquinoxRuntimeError, match="maximum number of steps"):
         sparse_minimise(unbounded, jnp.ones((3, 2)))
 
 
@@ -304,7 +308,10 @@ def test_consistent_graph_is_a_proven_minimum_at_zero_cost():
     """Exact measurements: the minimum is the truth up to the gauge, at cost 0, and the
     six gauge directions are S's null space (no prior needed)."""
     i, j, _ = random_graph(7, SOLVE_VERTICES, SOLVE_EXTRA)
-    truth = mj.SE3(mj.SO3.random(jax.random.PRNGKey(7), (SOLVE_VERTICES,)), jax.random.normal(jax.random.PRNGKey(8), (SOLVE_VERTICES, 3)))
+    truth = mj.SE3(
+        mj.SO3.random(jax.random.PRNGKey(7), (SOLVE_VERTICES,)),
+        jax.random.normal(jax.random.PRNGKey(8), (SOLVE_VERTICES, 3)),
+    )
     measured = _relative(truth, i, j)
     graph = PoseGraph(i, j, measured, None, num_nodes=SOLVE_VERTICES)
     start = truth.retract(0.3 * jax.random.normal(jax.random.PRNGKey(9), (SOLVE_VERTICES, 6)))

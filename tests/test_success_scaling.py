@@ -140,7 +140,7 @@ def _near_inf_problems(pairs):
     """The problems of scipy's test_align_vectors_near_inf (scipy/spatial/transform/
     tests/test_rotation.py), as they are built there."""
     n = 100
-    mats = [Rotation.random(n, rng=10 + i).as_matrix() for i in range(6)]  # pyright: ignore[reportCallIssue]
+    mats = [Rotation.random(n, rng=10 + i).as_matrix() for i in range(6)]  # pyright: ignore[reportArgumentType]
     if pairs == 2:
         a = np.stack([1 * mats[0][:, 0], 2 * mats[1][:, 0]], axis=1)
         b = np.stack([3 * mats[2][:, 0], 4 * mats[3][:, 0]], axis=1)
@@ -159,7 +159,7 @@ def test_align_vectors_near_inf(pairs):
     sol, ok = solve_batch(a, b, w, jnp.float64)
     infinite = [np.inf] + weights[1:]
     for k in range(a.shape[0]):
-        reference, _ = Rotation.align_vectors(a[k], b[k], weights=infinite)
+        reference = Rotation.align_vectors(a[k], b[k], weights=infinite)[0]
         matrix = Rotation.from_quat(np.asarray(sol.value.wxyz[k]), scalar_first=True).as_matrix()  # pyright: ignore[reportCallIssue]
         np.testing.assert_allclose(matrix, reference.as_matrix(), atol=1e-4)
     assert ok.all(), np.flatnonzero(~ok)
@@ -224,7 +224,7 @@ def test_cli_rescales_each_row(tmp_path, dtype, scales):
     out = np.load(tmp_path / "out.npz")
     tolerance = 1e-7 if dtype == "float64" else 1e-4
     for k in range(u.shape[0]):
-        reference, _ = Rotation.align_vectors(u[k], v[k])
+        reference = Rotation.align_vectors(u[k], v[k])[0]
         assert angle_to(out["wxyz"][k], reference.as_matrix()) <= tolerance, k
     assert np.all(out["status"] == "successful") and np.all(out["unique"])
 
@@ -281,7 +281,7 @@ def _graph_cases():
     rng = np.random.default_rng(5)
     for s in range(8):
         k = 3 + s % 2
-        extra = [tuple(int(x) for x in sorted(rng.choice(k, 2, replace=False))) for _ in range(2)]
+        extra = [(int(a), int(b)) for a, b in (sorted(rng.choice(k, 2, replace=False)) for _ in range(2))]
         cases.append((s + 1, k, [(a, a + 1) for a in range(k - 1)] + extra))
     return cases
 
