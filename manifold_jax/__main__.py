@@ -431,21 +431,19 @@ def _power_of_two(largest: np.ndarray) -> np.ndarray:
     return np.where(usable, np.ldexp(1.0, -exponent), 1.0)
 
 
-def _unit_rows(x: np.ndarray) -> np.ndarray:
-    """Each row of (N, n, 3) scaled exactly by a power of two, its largest entry into [½, 1)."""
+def _row_factors(x: np.ndarray) -> np.ndarray:
+    """The power of two that brings each row of (N, n, 3) to a largest entry in [½, 1)."""
     with np.errstate(invalid="ignore"):
-        largest = np.max(np.abs(x), axis=(1, 2), initial=0.0)
-    return x * _power_of_two(largest)[:, None, None]
+        return _power_of_two(np.max(np.abs(x), axis=(1, 2), initial=0.0))
 
 
-def _unit_weights(weights: np.ndarray | None) -> np.ndarray | None:
-    """Each row of weights scaled exactly by a power of two, its largest finite entry
-    into [½, 1); infinite weights stay infinite."""
+def _weight_factors(weights: np.ndarray | None, num_fits: int) -> np.ndarray:
+    """The power of two that brings each row's largest finite weight into [½, 1)
+    (infinite weights stay infinite); 1 without weights."""
     if weights is None:
-        return None
+        return np.ones(num_fits)
     with np.errstate(invalid="ignore"):
-        largest = np.max(np.where(np.isfinite(weights), np.abs(weights), 0.0), axis=1, initial=0.0)
-    return weights * _power_of_two(largest)[:, None]
+        return _power_of_two(np.max(np.where(np.isfinite(weights), np.abs(weights), 0.0), axis=1, initial=0.0))
 
 
 def _fit_rotations(options) -> int:
@@ -467,7 +465,11 @@ def _fit_rotations(options) -> int:
                 # The rotation does not depend on a positive factor on u, v or w, and the
                 # solve's arithmetic needs them near 1 (data × 1e-160 has a cost below the
                 # smallest normal float, which XLA flushes to 0; in float32 far sooner).
-                u_unit, v_unit, weights_unit = _unit_rows(u), _unit_rows(v), _unit_weights(weights)
+                # Exact (powers of two); the chart gradient and Hessian of the scaled row
+                # are its own times su·sv·sw, divided out of grad_norm and min_eigenvalue.
+                su, sv, sw = _row_factors(u), _row_factors(v), _weight_factors(weights, num_fits)
+                u_unit, v_unit = u * su[:, None, None], v * sv[:, None, None]
+                weights_unit = None if weights is None else weights * sw[:, None]
                 try:
                     data = wahba_data(u_unit, v_unit, weights_unit)
                 except ValueError as error:
@@ -495,7 +497,11 @@ def _fit_rotations(options) -> int:
                 constrained |= np.any(np.isposinf(weights), axis=1)
             usable = unique & ~constrained & (status == "successful")
             sensitivity = _sensitivity(u, v, weights, matrix, usable)
-            grad_norm, min_eigenvalue = solved["grad_norm"], solved["min_eigenvalue"]
+            scale = su * sv * sw  # float64: a factor 2^±1000 has no float32
+            with np.errstate(over="ignore", under="ignore"):
+                grad_norm, min_eigenvalue = (
+                    (solved[name] / scale).astype(solved[name].dtype) for name in ("grad_norm", "min_eigenvalue")
+                )
         else:
             solved = dict(compile_seconds=0.0, solve_seconds=0.0)
             wxyz, matrix_out, cost = np.zeros((0, 4), dtype), np.zeros((0, 3, 3), dtype), np.zeros((0,))
