@@ -242,9 +242,12 @@ recorded = np.array(history)
 assert len(recorded) == int(sol.stats["num_steps"]) and recorded[-1, 0] == f_min
 assert np.isclose(recorded[0, 0], numpy_cost(matrices(start)), rtol=1e-12)
 assert np.all(np.diff(recorded[:, 0]) <= 0)
-# Faster than linear: each ratio |g_k+1| / |g_k| far below the one before.
-ratios = recorded[1:, 1] / recorded[:-1, 1]
-assert np.all(ratios[1:] < 0.1 * ratios[:-1])
+# Faster than linear: each ratio |g_k+1| / |g_k| far below the one before, until |g|
+# reaches the rounding level of f's gradient (f's rounding, eps·f, over √n coordinates,
+# with room to spare): a last step there only confirms the floor.
+floor = 1e3 * np.finfo(np.float64).eps * f_min * np.sqrt(6 * K)
+ratios = (recorded[1:, 1] / recorded[:-1, 1])[recorded[1:, 1] > floor]
+assert len(ratios) >= 3 and np.all(ratios[1:] < 0.1 * ratios[:-1])
 
 # %% [markdown]
 # Each record is the cost and gradient norm at the point the solver holds after that step (a
