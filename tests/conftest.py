@@ -5,6 +5,7 @@ hypothesis derandomised, so that a run is reproducible: the property tests draw 
 same examples on every machine (set `HYPOTHESIS_PROFILE=explore` to hunt with fresh
 random examples instead)."""
 
+import gc
 import os
 
 # The suite is dominated by XLA's compilation of many small solves, not by running
@@ -18,6 +19,7 @@ USER_ENVIRONMENT = dict(os.environ)
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 from hypothesis import settings  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -32,3 +34,16 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 def pytest_configure(config):
     # Tests of whole processes (a real SIGINT at several moments): deselect with -m "not slow".
     config.addinivalue_line("markers", "slow: a test that runs for more than about 10 s")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Each compiled XLA:CPU program keeps a few memory mappings of its code for as long as
+    JAX caches it. A worker that runs half the suite compiles thousands of programs (one
+    file with a property test alone holds about 10⁴ mappings), and at Linux's
+    `vm.max_map_count` (65530 by default) the next compile dies with a segmentation fault
+    inside XLA: twice in CI, in whichever test compiled next. A file's tests share its
+    compiled functions; between files they are released."""
+    yield
+    jax.clear_caches()
+    gc.collect()
