@@ -497,10 +497,11 @@ def _fit_rotations(options) -> int:
                 constrained |= np.any(np.isposinf(weights), axis=1)
             usable = unique & ~constrained & (status == "successful")
             sensitivity = _sensitivity(u, v, weights, matrix, usable)
-            scale = su * sv * sw  # float64: a factor 2^±1000 has no float32
+            # In float64 (a factor 2^±1000 has no float32), one factor at a time: their
+            # product may overflow where the quotient is merely small.
             with np.errstate(over="ignore", under="ignore"):
                 grad_norm, min_eigenvalue = (
-                    (solved[name] / scale).astype(solved[name].dtype) for name in ("grad_norm", "min_eigenvalue")
+                    (solved[name] / su / sv / sw).astype(solved[name].dtype) for name in ("grad_norm", "min_eigenvalue")
                 )
         else:
             solved = dict(compile_seconds=0.0, solve_seconds=0.0)
