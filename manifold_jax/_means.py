@@ -2,13 +2,13 @@
 
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._minimise import minimise
 from ._so3 import SO3
 
 
-def _spread(mean: SO3, data) -> Float:
+def _spread(mean: SO3, data) -> Float[Array, ""]:
     """½ Σ wᵢ θᵢ² / Σ wᵢ, θᵢ the angle between `mean` and the i-th rotation."""
     rotations, weights = data
     angles = (rotations.inverse() @ mean).log()
