@@ -92,8 +92,9 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
     import optimistix as optx
     import manifold_jax as mj
 
-    # The rotation that takes the axes e_x, e_y, e_z onto e_z, e_y, e_x.
-    fn = lambda r, v: jnp.sum((r.apply(v) - v[::-1]) ** 2)
+    # The rotation that takes the axes e_x, e_y, e_z onto e_z, e_x, e_y (a third of a
+    # turn about the diagonal).
+    fn = lambda r, v: jnp.sum((r.apply(v) - jnp.roll(v, 1, axis=0)) ** 2)
     y0, args = mj.SO3.identity(), jnp.eye(3)
     sol = mj.minimise(fn, y0, args, solver=mj.Newton())
     # The same solver through optimistix's own entry point.
