@@ -16,6 +16,7 @@ from equinox import AbstractVar
 from jaxtyping import PyTree, Scalar
 
 from ._chart import residual_jacobian_aux
+from ._cholesky import cholesky, cholesky_solve
 from ._eigh import JACOBI_MAX_SIZE
 from ._solver import AbstractChartSolver
 from ._trust_region import newton_step
@@ -33,29 +34,16 @@ _REJECTED_DIVISOR = 4
 def _solve_symmetric(matrix, rhs):
     """matrix⁻¹ rhs for LM's damped matrix JᵀJ + D, symmetric positive definite (D > 0).
 
-    Up to `_eigh.JACOBI_MAX_SIZE` by a Cholesky factorisation written out entry by
-    entry (static indices: no LAPACK call, whose batched LU hung under `vmap`, see
-    `_eigh.JACOBI_MAX_SIZE`; and no iteration), larger by `jnp.linalg.solve`. A
-    singular matrix gives a non-finite step, as LU does, which the solver rejects."""
+    Up to `_eigh.JACOBI_MAX_SIZE` by a Cholesky factorisation unrolled over its
+    columns (`_cholesky`), larger by `jnp.linalg.solve`. A singular matrix gives a
+    non-finite step, as LU does, which the solver rejects."""
     n = matrix.shape[-1]
     if n == 0:
         return rhs
     if n > JACOBI_MAX_SIZE:
         return jnp.linalg.solve(matrix, rhs)
-    lower = [[None] * n for _ in range(n)]
-    for j in range(n):
-        pivot = matrix[j, j] - sum(lower[j][k] ** 2 for k in range(j))
-        lower[j][j] = jnp.sqrt(pivot)
-        for i in range(j + 1, n):
-            lower[i][j] = (matrix[i, j] - sum(lower[i][k] * lower[j][k] for k in range(j))) / lower[j][j]
-    # L z = rhs, then Lᵀ x = z.
-    z = [None] * n
-    for i in range(n):
-        z[i] = (rhs[i] - sum(lower[i][k] * z[k] for k in range(i))) / lower[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (z[i] - sum(lower[k][i] * x[k] for k in range(i + 1, n))) / lower[i][i]
-    return jnp.stack(x)
+    lower, exists = cholesky(matrix)
+    return jnp.where(exists, cholesky_solve(lower, rhs), jnp.nan)
 
 
 def _gauss_newton_model(fn, y, args, loss: AbstractLoss | None = None):
