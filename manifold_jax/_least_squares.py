@@ -19,7 +19,6 @@ from ._chart import residual_jacobian_aux
 from ._cholesky import cholesky, cholesky_solve
 from ._eigh import JACOBI_MAX_SIZE
 from ._solver import AbstractChartSolver
-from ._trust_region import newton_step
 from .losses import AbstractLoss, block_size
 
 # Ceres' min_lm_diagonal and max_lm_diagonal (Solver::Options): the clamp on LM's
@@ -139,10 +138,10 @@ class GaussNewton(AbstractChartLeastSquaresSolver):
     def always_accept(self) -> bool:
         return True
 
-    def propose(self, grad, hessian, spectrum, radius):
+    def propose(self, grad, hessian, model, radius):
         # −(JᵀJ)⁺Jᵀr: the minimum-norm step, finite when the residuals do not
         # determine every direction.
-        return newton_step(spectrum), jnp.array(True)
+        return model.newton_step(), jnp.array(True)
 
     def next_radius(self, radius, step_norm, ratio):
         return radius
@@ -181,12 +180,12 @@ class LevenbergMarquardt(AbstractChartLeastSquaresSolver):
     def always_accept(self) -> bool:
         return False
 
-    def propose(self, grad, hessian, spectrum, radius):
+    def propose(self, grad, hessian, model, radius):
         # Ceres clamps the diagonal to [1e-6, 1e32] in absolute terms; here after
         # dividing JᵀJ by its largest entry, so that no step depends on the scale of f.
-        diagonal = jnp.diag(hessian) / spectrum.scale
+        diagonal = jnp.diag(hessian) / model.scale
         damping = jnp.clip(diagonal, _MIN_DIAGONAL, _MAX_DIAGONAL) / radius
-        step = -_solve_symmetric(hessian / spectrum.scale + jnp.diag(damping), grad / spectrum.scale)
+        step = -_solve_symmetric(hessian / model.scale + jnp.diag(damping), grad / model.scale)
         # Damped, so never quite the model's minimiser; but shorter than it and along a
         # direction of descent, so a step that shrank the gradient and lowered f by the
         # trapezoid rule is as good as a Newton step (see `AbstractChartSolver`).

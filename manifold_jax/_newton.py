@@ -9,7 +9,6 @@ from jaxtyping import PyTree, Scalar
 from ._chart import value_grad_aux, value_grad_hessian_aux
 from ._manifold import tangent_dim
 from ._solver import AbstractChartSolver
-from ._trust_region import newton_step, trust_region_step
 
 # The tangent dimension from which `Newton(hessian="auto")` works with Hessian-vector
 # products (Steihaug–Toint CG) instead of a dense H: on a rotation-averaging objective
@@ -144,10 +143,10 @@ class Newton(AbstractChartSolver, optx.AbstractMinimiser):
             return value_grad_aux(fn, y, args)
         return value_grad_hessian_aux(fn, y, args)
 
-    def propose(self, grad, hessian, spectrum, radius):
+    def propose(self, grad, hessian, model, radius):
         if self.pure:
-            return newton_step(spectrum), jnp.array(True)
-        step, shift = trust_region_step(spectrum, radius)
+            return model.newton_step(), jnp.array(True)
+        step, shift = model.trust_region_step(radius)
         # σ = 0: the interior solution, i.e. the Newton step of a convex model.
         return step, shift == 0
 

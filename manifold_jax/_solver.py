@@ -7,8 +7,9 @@ at the point proposed by the previous step, then
 1. accepts or rejects that point by comparing the actual decrease of f with the
    decrease the previous model predicted (trust-region methods), or always accepts
    it (the paper's pure step);
-2. diagonalises the model at the accepted point (`model_spectrum`), and asks whether
-   that point is already a minimum (`is_converged`);
+2. reads the model at the accepted point off its eigendecomposition (`Spectrum`) or,
+   where that gives the same answers, a Cholesky factor (`CholeskyModel`), and asks
+   whether that point is already a minimum;
 3. proposes the next step p from the model, scaled down if it would leave a chart's
    trusted domain (`step_limit`), and the point retract(y, p): q ⊗ q(p) for
    rotations (eqs. 16–17).
@@ -41,9 +42,9 @@ import optimistix as optx
 from equinox import AbstractVar
 from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
-from ._eigh import symmetric_eigh
+from ._eigh import JACOBI_MAX_SIZE, symmetric_eigh
 from ._manifold import retract, step_limit, tangent_dim, tangent_dtype
-from ._misc import safe_divide, safe_norm, scaled_norm, tree_where, usable_scale
+from ._misc import cheap_unless, safe_divide, safe_norm, scaled_norm, tree_where, usable_scale
 from ._steihaug import (
     BlockPreconditioner,
     block_diagonal,
@@ -56,15 +57,12 @@ from ._steihaug import (
 from ._trust_region import (
     FLAT_CURVATURE,
     FLAT_GRADIENT,
+    CholeskyModel,
     Spectrum,
-    condition_number,
-    convergence_checks,
-    is_converged,
     jacobi_scaling,
     model_decrease,
+    model_factor,
     model_spectrum,
-    newton_step,
-    null_space_dim,
 )
 
 # optimistix's results cannot be extended (its loop combines them with its own
@@ -86,6 +84,10 @@ _FLOOR_SHRINK = 0.5
 # A radius below this many eps times 1 + |y| is at the rounding level of the point:
 # nothing is left to try, and the loop stops without evidence of a minimum.
 _STALL_RADIUS = 10
+# The tangent dimensions whose dense model is read off a Cholesky factor where it can
+# be (`_dense_plan`): those the cyclic-Jacobi eigendecomposition would diagonalise. A
+# 3×3 H has a closed form as cheap as the factor.
+_FACTOR_SIZES = range(4, JACOBI_MAX_SIZE + 1)
 
 
 def default_tolerance(dtype) -> float:
@@ -232,12 +234,14 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
 
     @abc.abstractmethod
     def propose(
-        self, grad: Float[Array, " n"], hessian: Float[Array, "n n"], spectrum: Spectrum, radius: Scalar
+        self, grad: Float[Array, " n"], hessian: Float[Array, "n n"], model: Spectrum | CholeskyModel, radius: Scalar
     ) -> tuple[Float[Array, " n"], Bool[Array, ""]]:
         """The next step from the model, and whether it is the model's own minimiser
         (not shortened by the radius or damping). The model is given in Jacobi-scaled
-        coordinates (`_trust_region.jacobi_scaling`; `spectrum` is that of the scaled
-        `hessian`), the step is returned in them, and the radius bounds it there."""
+        coordinates (`_trust_region.jacobi_scaling`; `model` is read off the scaled
+        `hessian`, and gives `newton_step()`, `trust_region_step(radius)` and `scale`),
+        the step is returned in them, and the radius bounds it there. A step the model
+        cannot give exactly is non-finite: then the step is taken from the `Spectrum`."""
 
     @abc.abstractmethod
     def next_radius(self, radius: Scalar, step_norm: Scalar, ratio: Scalar) -> Scalar:
@@ -314,7 +318,9 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         ratio = jnp.where(newton_worked, jnp.maximum(ratio, _NEWTON_WORKED_RATIO), ratio)
         return jnp.where(finite, ratio, -jnp.inf)
 
-    def _at_rounding_floor(self, y, condition, newton_norm, previous_newton_norm, dtype, tolerance) -> Bool[Array, ""]:
+    def _at_rounding_floor(
+        self, n, y_norm, condition, newton_norm, previous_newton_norm, dtype, tolerance
+    ) -> Bool[Array, ""]:
         """Whether the Newton step has stopped shrinking at the rounding level of an
         ill-conditioned problem, below the tolerance's reach.
 
@@ -330,36 +336,66 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         (`python benchmarks/conditioning.py`, benchmarks/NOTES.md).
         """
         # The gradient's rounding level is the one `model_spectrum` calls a slope along a
-        # flat direction noise: FLAT_GRADIENT·n·eps times the largest curvature.
-        n = tangent_dim(y)
-        floor = FLAT_GRADIENT * n * jnp.finfo(dtype).eps * condition * (1 + self.norm(y))
+        # flat direction noise: FLAT_GRADIENT·n·eps times the largest curvature. `n` is
+        # the tangent dimension, `y_norm` the point's norm.
+        floor = FLAT_GRADIENT * n * jnp.finfo(dtype).eps * condition * (1 + y_norm)
         floor = jnp.minimum(floor, jnp.sqrt(tolerance))
         return (newton_norm <= floor) & (newton_norm >= _FLOOR_SHRINK * previous_newton_norm)
 
     def _dense_plan(self, fn, y, args, options, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
-        """Steps 2–3 from the dense model: diagonalise H once and read off the Newton
-        step, the evidence of a minimum and the trust-region step, all in Jacobi-scaled
-        coordinates, so that a chart whose coordinates are curved on very different
-        scales (a pose's rotation about a far-off origin) is judged by the problem's own
-        conditioning."""
+        """Steps 2–3 from the dense model: read the Newton step, the evidence of a minimum
+        and the trust-region step off the model once, all in Jacobi-scaled coordinates,
+        so that a chart whose coordinates are curved on very different scales (a pose's
+        rotation about a far-off origin) is judged by the problem's own conditioning.
+
+        The model is read off its eigendecomposition (`Spectrum`), or, past the 3×3
+        closed form, off a Cholesky factor (`CholeskyModel`) wherever that gives the
+        same answers: H positive definite with no flat direction, the rounding-floor
+        test decided by the factor's bounds on cond(H), and the step known. Under `vmap`
+        the eigendecomposition is then computed only in a step where some problem of
+        the batch needs it (`cheap_unless`)."""
         del fn, args, options
         # In Jacobi-scaled coordinates p = d ⊙ p̃ (`jacobi_scaling`): the model, its
         # evidence and the step; `propose` works in them too, and its step is mapped back.
         d = jacobi_scaling(hessian)
         scaled_grad, scaled_hessian = d * grad, d[:, None] * hessian * d[None, :]
-        spectrum = model_spectrum(scaled_grad, scaled_hessian, 1 + self.norm(y))
-        newton_norm = self.norm(d * newton_step(spectrum))
-        at_floor = self._at_rounding_floor(
-            y, condition_number(spectrum), newton_norm, state.newton_norm, dtype, tolerance
-        )
+        n = grad.shape[0]
+        dynamic, static = eqx.partition(self, eqx.is_array)
+
+        def read(model, operands):
+            dynamic, scaled_grad, scaled_hessian, radius, d, y_norm, previous, tolerance = operands
+            solver = eqx.combine(dynamic, static)
+            newton_norm = solver.norm(d * model.newton_step())
+            floors = [
+                solver._at_rounding_floor(n, y_norm, condition, newton_norm, previous, dtype, tolerance)
+                for condition in model.condition_bounds()
+            ]
+            no_slope, convex, null_dim = model.checks()
+            proposed, is_newton = solver.propose(scaled_grad, scaled_hessian, model, radius)
+            # The floor test matters only for a step beyond the tolerance.
+            decided = (newton_norm <= tolerance) | (floors[0] == floors[1])
+            exact = decided & jnp.all(jnp.isfinite(proposed))
+            return exact, (newton_norm, floors[1], no_slope, convex, null_dim, proposed, is_newton)
+
+        def by_spectrum(operands):
+            _, scaled_grad, scaled_hessian, *_, y_norm, _, _ = operands
+            return read(model_spectrum(scaled_grad, scaled_hessian, 1 + y_norm), operands)[1]
+
+        def by_factor(operands):
+            model = model_factor(operands[1], operands[2])
+            exact, out = read(model, operands)
+            return model.usable & exact, out
+
+        operands = (dynamic, scaled_grad, scaled_hessian, radius, d, self.norm(y), state.newton_norm, tolerance)
+        if n in _FACTOR_SIZES:
+            out = cheap_unless(by_factor, by_spectrum, operands)
+        else:
+            out = by_spectrum(operands)
+        newton_norm, at_floor, no_slope, convex, null_dim, proposed, is_newton = out
         step_small = (newton_norm <= tolerance) | at_floor
         resolved = _resolved(hessian, tolerance)
-        converged = is_converged(spectrum, step_small) & resolved
-        no_slope, convex = convergence_checks(spectrum)
-        checks = Checks(
-            step_small, at_floor & (newton_norm > tolerance), no_slope, convex, resolved, null_space_dim(spectrum)
-        )
-        proposed, is_newton = self.propose(scaled_grad, scaled_hessian, spectrum, radius)
+        converged = step_small & no_slope & convex & resolved
+        checks = Checks(step_small, at_floor & (newton_norm > tolerance), no_slope, convex, resolved, null_dim)
         length = safe_norm(proposed)
         proposed = d * proposed
         if not self.always_accept:
@@ -414,7 +450,9 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
             convex = smallest >= -FLAT_CURVATURE * n * jnp.finfo(grad.dtype).eps * jnp.abs(largest)
             condition = safe_divide(jnp.abs(largest), smallest_positive)
             condition = jnp.where(jnp.isfinite(smallest_positive), condition, 1)
-            at_floor = self._at_rounding_floor(y, condition, newton_norm, state.newton_norm, dtype, tolerance)
+            at_floor = self._at_rounding_floor(
+                n, length - 1, condition, newton_norm, state.newton_norm, dtype, tolerance
+            )
             step_small = (newton_norm <= tolerance) | at_floor
             resolved = _resolved(largest, tolerance)
             converged = convex & step_small & resolved

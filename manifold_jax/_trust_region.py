@@ -9,6 +9,13 @@ and the "hard case" included. The exact step is what keeps the paper's Newton st
 from converging to saddles while leaving it untouched near a minimum, where it *is*
 the pure Newton step and convergence is quadratic.
 
+**The common case, cheaper.** Near a minimum H is positive definite and the Newton
+step fits in the region; there a Cholesky factor (`model_factor`, `CholeskyModel`)
+gives the same step and, through its bounds on cond(H), the same evidence, for a
+fraction of an eigendecomposition past 3×3. It claims nothing it cannot prove: a
+factor that fails, or bounds that leave an eigenvalue possibly flat, or a step that
+does not fit, send the caller back to the spectrum (`_solver._dense_plan`).
+
 **Scale.** Multiplying the objective by c > 0 multiplies g and H by c and changes no
 step. The computation honours that: H is divided by its largest entry before it is
 diagonalised, g is carried as Vᵀg/s (a length in the tangent space), and the secular
@@ -30,6 +37,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Scalar
 
+from ._cholesky import cholesky, cholesky_solve, inverse_diagonal
 from ._eigh import symmetric_eigh
 from ._misc import safe_divide, safe_norm, safe_sqrt, usable_scale
 
@@ -61,6 +69,21 @@ class Spectrum(eqx.Module):
     eigenvectors: Float[Array, "n n"]
     coefficients: Float[Array, " n"]
     scale: Scalar
+
+    def newton_step(self) -> Float[Array, " n"]:
+        return newton_step(self)
+
+    def trust_region_step(self, radius: Scalar) -> tuple[Float[Array, " n"], Scalar]:
+        return trust_region_step(self, radius)
+
+    def condition_bounds(self) -> tuple[Scalar, Scalar]:
+        """cond(H) from below and from above: here both are the condition number."""
+        condition = condition_number(self)
+        return condition, condition
+
+    def checks(self) -> tuple[Bool[Array, ""], Bool[Array, ""], Int[Array, ""]]:
+        """(no slope along a flat direction, no negative curvature, `null_space_dim`)."""
+        return *convergence_checks(self), null_space_dim(self)
 
 
 def model_spectrum(grad: Float[Array, " n"], hessian: Float[Array, "n n"], length: ArrayLike = 1.0) -> Spectrum:
@@ -203,3 +226,77 @@ def trust_region_step(spectrum: Spectrum, radius: Scalar) -> tuple[Float[Array, 
     unit = jnp.where(interior, floor_step, jnp.where(hard, hard_step, boundary_step))
     shift = jnp.where(interior | hard, shift_floor, shift)
     return radius * (eigenvectors @ unit), shift * spectrum.scale
+
+
+# Below 1/(this · n · eps), a Cholesky factor's bounds on cond(H) prove that no
+# eigenvalue is flat (`FLAT_CURVATURE`): a margin for the rounding of the bounds.
+_FACTOR_MARGIN = 16.0
+
+
+class CholeskyModel(eqx.Module):
+    """The model (g, H) read off a Cholesky factor of H / `scale`, for the common case
+    of a positive definite H: the same Newton step, trust-region step and evidence as
+    `Spectrum` gives, without an eigendecomposition (`_solver.AbstractChartSolver.
+    _dense_plan` chooses between them).
+
+    Everything here holds only where `usable`: H's factor exists and its bounds on
+    cond(H) put every eigenvalue a margin above the flat level, so that the spectrum
+    has no flat direction and no negative curvature. cond(H) itself is not known, only
+    the bounds `condition_bounds`; where the answer depends on where in them it lies,
+    the caller asks the spectrum.
+
+    - `newton`: −H⁻¹g.
+    - `scale`: the largest |Hᵢⱼ| (1 when H is zero or not finite), as `Spectrum`'s.
+    - `lowest_condition`, `highest_condition`: bounds on cond(H), where `usable`.
+    """
+
+    newton: Float[Array, " n"]
+    scale: Scalar
+    lowest_condition: Scalar
+    highest_condition: Scalar
+    usable: Bool[Array, ""]
+
+    def newton_step(self) -> Float[Array, " n"]:
+        return self.newton
+
+    def condition_bounds(self) -> tuple[Scalar, Scalar]:
+        return self.lowest_condition, self.highest_condition
+
+    def checks(self) -> tuple[Bool[Array, ""], Bool[Array, ""], Int[Array, ""]]:
+        return jnp.array(True), jnp.array(True), jnp.array(0)
+
+    def trust_region_step(self, radius: Scalar) -> tuple[Float[Array, " n"], Scalar]:
+        """As `trust_region_step` where the Newton step fits in the region (the interior
+        case: the step itself, σ = 0); NaN where it does not, for the caller to ask
+        `Spectrum`. (Moré and Sorensen's iteration on the secular equation, a factor of
+        H + σI per iteration, would serve the boundary too; it was slower than sending
+        the few problems that need it to the spectrum, and made the program larger.)"""
+        interior = safe_norm(self.newton) <= radius
+        return jnp.where(interior, self.newton, jnp.nan), jnp.zeros((), self.newton.dtype)
+
+
+def model_factor(grad: Float[Array, " n"], hessian: Float[Array, "n n"]) -> CholeskyModel:
+    """The model (g, H) by a Cholesky factor of H (see `CholeskyModel`).
+
+    The bounds on cond(H) of a positive definite H are those of its extreme
+    eigenvalues: maxᵢ Hᵢᵢ ≤ λmax ≤ tr H, and 1/tr H⁻¹ ≤ λmin ≤ 1/maxᵢ (H⁻¹)ᵢᵢ, with the
+    diagonal of H⁻¹ from the factor's inverse."""
+    n = grad.shape[0]
+    eps = jnp.finfo(grad.dtype).eps
+    largest = jnp.max(jnp.abs(hessian), initial=0.0)
+    scale = usable_scale(largest).astype(grad.dtype)
+    matrix = hessian / scale
+    lower, exists = cholesky(matrix)
+    newton = -cholesky_solve(lower, grad / scale)
+    inverse = inverse_diagonal(lower)
+    diagonal = jnp.diagonal(matrix)
+    lowest = jnp.max(diagonal) * jnp.max(inverse)
+    highest = jnp.sum(diagonal) * jnp.sum(inverse)
+    usable = (
+        exists
+        & (largest > 0)
+        & jnp.isfinite(largest)
+        & (highest * _FACTOR_MARGIN * FLAT_CURVATURE * n * eps < 1)
+        & jnp.all(jnp.isfinite(newton))
+    )
+    return CholeskyModel(newton, scale, lowest, highest, usable)
