@@ -401,3 +401,22 @@ def test_memory_is_linear_in_the_edges(tmp_path):
         added[n] = peak - base
     assert added[4000] < 1200, added
     assert added[4000] - added[1000] < 3 * added[1000], added
+
+
+def test_a_failed_factorisation_is_damped_and_the_minimum_still_proven():
+    """Distance terms ((xᵢ − xⱼ)² − 1)² along a chain of points on a line, started
+    within 0.05 of each other: there every edge's curvature 12d² − 4 is negative, so H
+    is indefinite (numpy's eigenvalues of the dense Hessian, below) and its
+    factorisation at λ = 0 fails. The solve must damp (more factorisations than
+    steps) rather than stop, and end where the minimum is known in closed form, every
+    edge at length 1 (cost 0), proven there by H's own factorisation: successful."""
+    edges = EdgeSum(lambda a, b, _: (jnp.sum((a - b) ** 2) - 1.0) ** 2, [0, 1, 2, 3], [1, 2, 3, 4], None)
+    start = jnp.asarray(0.05 * np.random.default_rng(3).uniform(-1, 1, (5, 1)))
+    hessian = jax.hessian(lambda x: edges(x.reshape(5, 1)))(start.ravel())
+    assert np.linalg.eigvalsh(np.asarray(hessian))[0] < 0
+
+    sol = sparse_minimise(edges, start)
+    assert sol.result == optx.RESULTS.successful
+    np.testing.assert_allclose(np.abs(np.diff(np.asarray(sol.value)[:, 0])), 1.0, atol=1e-8)
+    assert float(sol.stats["value"]) < 1e-16
+    assert int(sol.stats["num_factorisations"]) > int(sol.stats["num_steps"])
