@@ -39,7 +39,12 @@ from .losses import AbstractLoss, robust_cost
 
 
 def _concrete(x) -> bool:
-    return not isinstance(x, Tracer)
+    """Whether the values of `x` can be read here to be checked: not under a trace, and
+    not a global array that spans several processes (`jax.distributed`: each process
+    holds only its own edges; as under a trace, `num_nodes` must then be given)."""
+    if isinstance(x, Tracer):
+        return False
+    return not (isinstance(x, jax.Array) and not x.is_fully_addressable)
 
 
 def _edge_indices(name: str, i, j, m_expected: int | None, num_nodes: int | None) -> tuple:
@@ -314,9 +319,10 @@ def rotation_averaging_cost(
     devices (`jax.device_put` refuses an uneven split): pad with edges of weight zero
     (any i ≠ j), which change neither the cost nor its derivatives. On several hosts,
     after `jax.distributed.initialize()`, build the same global arrays from each
-    process's edges with `jax.make_array_from_process_local_data(sharding, local_edges)`
-    and call the jitted solve on every process; the answer is replicated on every device
-    (the tests simulate several devices on one host; several hosts are untested here).
+    process's edges with `jax.make_array_from_process_local_data(sharding, local_edges)`,
+    give the graph its `num_nodes` (no process sees every index), and call the jitted
+    solve on every process; the answer is replicated on every device
+    (tests/test_distributed.py: two processes equal one).
     """
     return robust_cost(loss, _rotation_residuals(rotations, graph, kind))
 
