@@ -37,14 +37,20 @@ markdown_extensions:
 
 plugins:
   - search
-  # The notebooks are stored without outputs (tests/test_notebooks.py runs them);
-  # the site shows their code and text, not executed. Each .ipynb is generated from
-  # its jupytext source notebooks/NN_name.py.
+  # The notebooks are stored without outputs (each .ipynb is generated from its
+  # jupytext source notebooks/NN_name.py); the site executes them as it builds, so
+  # that their pages show the outputs and figures (a cell that raises fails the build;
+  # a few minutes on 2 cores). `MKDOCS_EXECUTE=false mkdocs serve` skips it.
+  # `custom_mathjax_url`: the MathJax that the notebook pages load for the config
+  # block nbconvert writes (MathJax 2's); without it mkdocs-jupyter writes an empty
+  # `<script src="">` and the pages show raw LaTeX (danielfrg/mkdocs-jupyter#212).
   - mkdocs-jupyter:
-      execute: false
+      execute: !ENV [MKDOCS_EXECUTE, true]
+      allow_errors: false
       include: ["notebooks/*.ipynb"]
       include_source: true
-      cache: false   # conversion without execution is fast; no .cache/ in the tree
+      custom_mathjax_url: "https://cdnjs.cloudflare.com/ajax/libs/mathjax/2.7.7/latest.js?config=TeX-AMS_CHTML-full,Safe"
+      cache: false   # no .cache/ in the tree
   - mkdocstrings:
       handlers:
         python:
@@ -64,6 +70,10 @@ plugins:
             show_signature_annotations: true
             separate_signature: true
             merge_init_into_class: true
+
+# Code blocks and notebook outputs wrap instead of overflowing the column.
+extra_css:
+  - stylesheets/wrap.css
 
 # The notebooks' .py sources (jupytext pairs of the .ipynb pages) and their config.
 exclude_docs: |
