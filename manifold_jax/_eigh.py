@@ -4,9 +4,10 @@ For a rotation the chart Hessian is 3×3, and under `vmap` LAPACK's `syevd` is c
 once per problem; this closed form was several times faster, and as accurate on a set
 of hard matrices (repeated, triple, zero, near-multiples of I, 1e-8-conditioned
 spectra), in float64 and float32 (`python benchmarks/eigh.py`; figures in
-benchmarks/NOTES.md, "Eigendecomposition"). The solver diagonalises one Hessian per
+benchmarks/NOTES.md, "Eigendecomposition"). A 3×3 model is diagonalised at every
 step: with LAPACK that was the largest single cost of a step (benchmarks/NOTES.md,
-"Variants", the LAPACK row).
+"Variants", the LAPACK row). Larger models are diagonalised only where a Cholesky
+factor cannot stand in for the spectrum (`_solver._dense_plan`).
 """
 
 import jax

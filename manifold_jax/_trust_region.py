@@ -3,7 +3,7 @@
 The tangent spaces here are tiny (3 for a rotation, 6 for a pose), so the model is
 diagonalised once per solver step (`model_spectrum`), and everything a solver needs
 is read off the eigenbasis: the Newton step −H⁺g, the evidence that a point is a
-minimum (`is_converged`), and the exact solution of the trust-region subproblem
+minimum (`convergence_checks`), and the exact solution of the trust-region subproblem
 min m(p) s.t. |p| ≤ Δ (Moré & Sorensen 1983; Nocedal & Wright §4.3), indefinite H
 and the "hard case" included. The exact step is what keeps the paper's Newton step
 from converging to saddles while leaving it untouched near a minimum, where it *is*
@@ -143,22 +143,13 @@ def condition_number(spectrum: Spectrum) -> Scalar:
     return jnp.where(jnp.any(positive), safe_divide(largest, smallest), 1)
 
 
-def is_converged(spectrum: Spectrum, step_is_small: Bool[Array, ""]) -> Bool[Array, ""]:
-    """The evidence that the model's centre is a minimum, to working precision.
-
-    `step_is_small` says whether `newton_step(spectrum)` is within the solver's
-    tolerance: the gradient is small in the metric of the Hessian, which is the
-    distance to the minimum of the model, whatever the scale of f. Besides, g must
-    have no component along a flat direction (there the model is a slope, not a
-    minimum), and no curvature may be negative beyond rounding (a saddle or a maximum).
-    """
-    no_slope, convex = convergence_checks(spectrum)
-    return step_is_small & no_slope & convex
-
-
 def convergence_checks(spectrum: Spectrum) -> tuple[Bool[Array, ""], Bool[Array, ""]]:
-    """The two checks of `is_converged` besides the step's length: no slope along a
-    flat direction, and no negative curvature."""
+    """Two of the checks that the model's centre is a minimum, to working precision: g
+    has no component along a flat direction (there the model is a slope, not a
+    minimum), and no curvature is negative beyond rounding (a saddle or a maximum).
+    The third is the step's length: the Newton step within the solver's tolerance (the
+    gradient small in the metric of the Hessian, the distance to the model's minimum
+    whatever the scale of f), which `_solver._dense_plan` checks with them."""
     no_slope = ~jnp.any((spectrum.eigenvalues == 0) & (spectrum.coefficients != 0))
     convex = jnp.all(spectrum.eigenvalues >= 0)
     return no_slope, convex
