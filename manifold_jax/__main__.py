@@ -22,7 +22,8 @@ previous file.
 before raising `KeyboardInterrupt`, and the rename checks that record: an interrupt
 that some code swallows (XLA's garbage-collection callback drops exceptions raised in
 it) still stops the rename, so that an interrupt at any moment of `main` leaves the
-previous OUT.npz. (An interrupt before `main` runs, during the `import jax` that the
+previous OUT.npz; the process then ends at once with 130 (`run_program`: XLA may
+still be running work dispatched before it). (An interrupt before `main` runs, during the `import jax` that the
 package's `__init__` does before this module is loaded, is Python's own: a traceback,
 or lost where a C extension's initialisation or that callback swallows it.)
 
@@ -42,6 +43,7 @@ import sys
 import time
 import zipfile
 from collections import Counter
+from typing import NoReturn
 
 import jax
 import jax.numpy as jnp
@@ -776,5 +778,20 @@ def _run(argv: list[str] | None) -> int:
         return 2
 
 
+def run_program() -> NoReturn:
+    """The program's entry (`python -m manifold_jax`, the `manifold-jax` script):
+    `main`, then exit with its status. After an interrupt the process ends at once,
+    without finalising the interpreter: work that XLA dispatched before the interrupt
+    may still be running on its threads, and tearing the runtime down under it can end
+    the process with SIGSEGV instead of 130. Nothing is left to clean up by then:
+    `main` has removed its temporary file and printed its line."""
+    status = main()
+    if status == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run_program()

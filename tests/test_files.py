@@ -159,7 +159,10 @@ def test_a_real_interrupt_at_any_moment_of_main_leaves_the_previous_output(tmp_p
     source = _inputs(tmp_path, rows=2000)
     previous = b"the previous OUT.npz"
     environment = dict(os.environ, JAX_PLATFORMS="cpu", MANIFOLD_JAX_COMPILE_CACHE="off")
-    for delay in (0.0, 0.5, 2.0):
+    # Several moments in the compile: there an interrupt left XLA work running, and
+    # finalising the interpreter under it ended the process with SIGSEGV about half
+    # the time (see `run_program`).
+    for delay in (0.0, 0.5, 1.0, 1.5, 2.0, 2.5):
         (tmp_path / "out.npz").write_bytes(previous)
         process = subprocess.Popen(
             [sys.executable, "-m", "manifold_jax", "fit-rotations", source, "-o", tmp_path / "out.npz"],
