@@ -185,14 +185,44 @@ def _jacobi_eigh(matrix: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float
     return eigenvalues[order] * safe_scale, v[:, order]
 
 
+def _perturbation_rule(eigh):
+    """`eigh` with its derivative given by first-order perturbation theory, as in
+    `jnp.linalg.eigh`'s own rule: with Ȧ' = Vᵀ Ȧ V, λ̇ = diag(Ȧ') and
+    V̇ = V (F ∘ Ȧ'), Fᵢⱼ = 1/(λⱼ − λᵢ) off the diagonal. Where two eigenvalues are
+    exactly equal their eigenvectors have no derivative; F is 0 there (JAX's rule
+    gives infinity), so a function of V loses the terms that mix those two vectors,
+    and nothing turns into NaN.
+
+    A rule rather than the derivative of the computation: reverse mode cannot pass
+    through Jacobi's `while_loop` at all, and through the closed form's square roots
+    and divisions it is NaN at a repeated eigenvalue; differentiating through the
+    solver's iterations (`optimistix.RecursiveCheckpointAdjoint`) needs both."""
+    decomposition = jax.custom_jvp(eigh)
+
+    @decomposition.defjvp
+    def rule(primals, tangents):
+        (matrix,), (tangent,) = primals, tangents
+        eigenvalues, vectors = decomposition(matrix)
+        gaps = eigenvalues[None, :] - eigenvalues[:, None]
+        reciprocal = jnp.where(gaps != 0, 1 / jnp.where(gaps != 0, gaps, 1), 0)
+        rotated = vectors.T @ (0.5 * (tangent + tangent.T)) @ vectors
+        return (eigenvalues, vectors), (jnp.diagonal(rotated), vectors @ (reciprocal * rotated))
+
+    return decomposition
+
+
+_EIGH_3X3 = _perturbation_rule(_eigh_3x3)
+_JACOBI_EIGH = _perturbation_rule(_jacobi_eigh)
+
+
 def symmetric_eigh(a: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float[Array, "n n"]]:
     """Eigenvalues (ascending) and orthonormal eigenvectors (columns) of a symmetric
     matrix: directly for 1×1, in closed form for 3×3, by Jacobi rotations up to
     `JACOBI_MAX_SIZE`, by `jnp.linalg.eigh` otherwise."""
     if a.shape == (3, 3):
-        return _eigh_3x3(a)
+        return _EIGH_3X3(a)
     if a.shape == (1, 1):
         return a[0], jnp.ones_like(a)
     if 1 < a.shape[-1] <= JACOBI_MAX_SIZE:
-        return _jacobi_eigh(a)
+        return _JACOBI_EIGH(a)
     return jnp.linalg.eigh(a)

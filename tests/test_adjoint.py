@@ -94,3 +94,38 @@ def test_optimistix_ambient_adjoint_would_be_wrong(problem):
     expected = jax.jacfwd(wahba_closed_form)(u, v, w)
     relative_error = np.linalg.norm(ambient - expected) / np.linalg.norm(expected)
     assert not relative_error < 1e-3  # wrong (or NaN), where ours agrees to 1e-9 above
+
+
+def _kabsch(p, q):
+    """The closed-form registration (Umeyama): argmin over (R, t) of Σ|R p + t − q|²."""
+    pc, qc = p.mean(0), q.mean(0)
+    left, _, right = jnp.linalg.svd((q - qc).T @ (p - pc))
+    rotation = left @ jnp.diag(jnp.array([1.0, 1.0, jnp.linalg.det(left @ right)])) @ right
+    return rotation, qc - rotation @ pc
+
+
+@pytest.mark.parametrize("solve", ["minimise", "least_squares"])
+def test_differentiating_through_the_iterations_past_rotations(solve):
+    """The same for SE(3), against the closed-form registration. Newton's 6×6 model
+    is factored or diagonalised by Jacobi sweeps (a `while_loop`, which reverse mode
+    cannot pass without the eigendecomposition's own derivative rule); LM's damped
+    system is solved through a Cholesky factor."""
+    rng = np.random.default_rng(21)
+    p = jnp.asarray(rng.normal(size=(12, 3)))
+    angle = jnp.asarray(rng.normal(size=3) * 0.3)
+    q = mj.SO3.exp(angle).apply(p) + jnp.asarray([0.3, -0.2, 0.1]) + 0.05 * jnp.asarray(rng.normal(size=(12, 3)))
+    residuals = lambda pose, a: pose.apply(a[0]) - a[1]
+
+    def fitted(q):
+        if solve == "minimise":
+            cost = lambda pose, a: 0.5 * jnp.sum(residuals(pose, a) ** 2)
+            sol = mj.minimise(cost, mj.SE3.identity(), (p, q), adjoint=optx.RecursiveCheckpointAdjoint())
+        else:
+            sol = mj.least_squares(residuals, mj.SE3.identity(), (p, q), adjoint=optx.RecursiveCheckpointAdjoint())
+        return sol.value.rotation.as_matrix(), sol.value.translation
+
+    ours = jax.jacrev(fitted)(q)
+    expected = jax.jacfwd(lambda q: _kabsch(p, q))(q)
+    for a, b in zip(ours, expected):
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(a, b, atol=1e-8)

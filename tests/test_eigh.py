@@ -103,3 +103,48 @@ def test_jacobi_in_float32_and_the_lm_solve():
     b = rng.normal(size=(64, 6))
     x = jax.jit(jax.vmap(_solve_symmetric))(jnp.asarray(spd), jnp.asarray(b))
     np.testing.assert_allclose(x, np.linalg.solve(spd, b[..., None])[..., 0], rtol=1e-10, atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(n=st.integers(2, JACOBI_MAX_SIZE), seed=st.integers(0, 2**16))
+def test_derivatives_match_finite_differences(n, seed):
+    """The eigendecomposition's derivative (a rule for Jacobi's sweeps) against central
+    differences of LAPACK's, for eigenvalues and for a function of the eigenvectors
+    (V diag(exp λ) Vᵀ, the matrix exponential), forward and reverse mode alike."""
+    rng = np.random.default_rng(seed)
+    q = np.linalg.qr(rng.normal(size=(n, n)))[0]
+    values = np.sort(rng.uniform(-2, 2, n)) + np.arange(n) * 0.2  # gaps of at least 0.2
+    a = (q * values) @ q.T
+    direction = rng.normal(size=(n, n))
+    direction = direction + direction.T
+
+    def spectral(m, eigh):
+        lam, vec = eigh(m)
+        return lam, (vec * np.exp(lam) if eigh is np.linalg.eigh else vec * jnp.exp(lam)) @ vec.T
+
+    h = 1e-6
+    plus, minus = (spectral(a + s * h * direction, np.linalg.eigh) for s in (1, -1))
+    expected = [(p - m) / (2 * h) for p, m in zip(plus, minus)]
+    _, forward = jax.jvp(lambda m: spectral(m, symmetric_eigh), (jnp.asarray(a),), (jnp.asarray(direction),))
+    for ours, oracle in zip(forward, expected):
+        np.testing.assert_allclose(ours, oracle, atol=1e-7)
+    # Reverse mode: ⟨cotangent, J·direction⟩ = ⟨Jᵀ·cotangent, direction⟩.
+    weights = rng.normal(size=(n, n))
+    scalar = lambda m: jnp.sum(weights * spectral(m, symmetric_eigh)[1])
+    reverse = jax.grad(scalar)(jnp.asarray(a))
+    np.testing.assert_allclose(np.sum(reverse * direction), np.sum(weights * expected[1]), atol=1e-6)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 6, 8])
+def test_derivative_at_repeated_eigenvalues_is_finite(n):
+    """Equal eigenvalues (a multiple of I, a diagonal with repeats), where the
+    eigenvectors have no derivative: nothing is NaN, and the eigenvalues' derivatives
+    still sum to that of the trace."""
+    rng = np.random.default_rng(n)
+    direction = rng.normal(size=(n, n))
+    direction = direction + direction.T
+    for a in (2.0 * np.eye(n), np.diag(np.where(np.arange(n) < (n + 1) // 2, 1.0, 3.0))):
+        (_, _), (values_dot, vectors_dot) = jax.jvp(symmetric_eigh, (jnp.asarray(a),), (jnp.asarray(direction),))
+        assert np.all(np.isfinite(vectors_dot))
+        np.testing.assert_allclose(np.sum(values_dot), np.trace(direction), atol=1e-12)
+        assert np.all(np.isfinite(jax.grad(lambda m: jnp.sum(symmetric_eigh(m)[1] ** 3))(jnp.asarray(a))))
