@@ -10,7 +10,7 @@ from . import g2o as g2o, losses as losses, manifold as manifold, objectives as 
 from ._adjoint import ImplicitAdjoint as ImplicitAdjoint
 from ._batch import batch_minimise as batch_minimise
 from ._chart import value_grad_hessian as value_grad_hessian
-from ._covariance import covariance as covariance
+from ._covariance import covariance as covariance, marginal_covariances as marginal_covariances
 from ._least_squares import GaussNewton as GaussNewton, LevenbergMarquardt as LevenbergMarquardt
 from ._line import Line3 as Line3
 from ._manifold import (

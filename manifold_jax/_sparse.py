@@ -373,6 +373,25 @@ class SparsePattern(eqx.Module):
 # -- the sparse direct solve --------------------------------------------------------------
 
 
+def factor_positive_definite(matrix):
+    """SuperLU's factorisation of a symmetric sparse matrix (scipy CSC, float64), or
+    None unless it is positive definite. No pivoting off the diagonal (a threshold of
+    0) and a symmetric ordering: the diagonal of U is then the pivots of its LDLᵀ, all
+    positive iff the matrix is positive definite."""
+    import scipy.sparse.linalg
+
+    try:
+        lu = scipy.sparse.linalg.splu(
+            matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+        )
+    except RuntimeError:  # exactly singular
+        return None
+    pivots = lu.U.diagonal()
+    if not (np.array_equal(lu.perm_r, lu.perm_c) and np.all(pivots > 0)):
+        return None
+    return lu
+
+
 def _factorise(data, grad, c_positions, c_rows, c_indptr, b_positions, b_rows, b_columns, free, anchor_size):
     """The host side of the step: factor the free block C of M (CSC values `data`) with
     scipy's SuperLU and solve C Y = [Bᵀ | g_c] for the d + 1 right-hand sides (B the
@@ -380,7 +399,6 @@ def _factorise(data, grad, c_positions, c_rows, c_indptr, b_positions, b_rows, b
     whatever the dtype of the model. Returns (ok, Y, the ratio of the largest to the
     smallest pivot)."""
     import scipy.sparse
-    import scipy.sparse.linalg
 
     dtype = data.dtype
     data, grad = np.asarray(data, np.float64), np.asarray(grad, np.float64)
@@ -391,18 +409,12 @@ def _factorise(data, grad, c_positions, c_rows, c_indptr, b_positions, b_rows, b
     rhs = np.zeros((n_free, d + 1))
     rhs[b_columns, b_rows] = data[b_positions]
     rhs[:, d] = grad[free]
-    c = scipy.sparse.csc_matrix((data[c_positions], c_rows, c_indptr), shape=(n_free, n_free))
-    try:
-        # No pivoting off the diagonal (a threshold of 0) and a symmetric ordering: the
-        # diagonal of U is then the pivots of C's LDLᵀ, all positive iff C is PD.
-        lu = scipy.sparse.linalg.splu(
-            c, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
-        )
-    except RuntimeError:  # exactly singular
+    lu = factor_positive_definite(
+        scipy.sparse.csc_matrix((data[c_positions], c_rows, c_indptr), shape=(n_free, n_free))
+    )
+    if lu is None:
         return fail
     pivots = lu.U.diagonal()
-    if not (np.array_equal(lu.perm_r, lu.perm_c) and np.all(pivots > 0)):
-        return fail
     solution = lu.solve(rhs)
     if not np.all(np.isfinite(solution)):
         return fail
