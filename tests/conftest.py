@@ -32,8 +32,12 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def pytest_configure(config):
-    # Tests of whole processes (a real SIGINT at several moments): deselect with -m "not slow".
-    config.addinivalue_line("markers", "slow: a test that runs for more than about 10 s")
+    # The fast tier, `pytest -m "not slow"` (about 3 minutes on 2 cores, against 25 for the
+    # whole suite): a test is marked slow when it took 3 s or more, its compilation
+    # included, in a full run on 2 cores (`pytest --durations=0`). What is left still
+    # touches every module. Whole processes (the CLI's real SIGINTs, the notebooks, the
+    # distributed and sharded solves) are all slow.
+    config.addinivalue_line("markers", "slow: a test that takes 3 s or more (compilation included); see conftest.py")
 
 
 @pytest.fixture(autouse=True, scope="module")

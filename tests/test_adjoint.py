@@ -22,6 +22,7 @@ def problem():
     return jnp.asarray(u[0]), jnp.asarray(v[0]), jnp.asarray(w[0])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["jacfwd", "jacrev"])
 def test_solution_derivative_matches_closed_form(problem, mode):
     u, v, w = problem
@@ -32,6 +33,7 @@ def test_solution_derivative_matches_closed_form(problem, mode):
         np.testing.assert_allclose(a, b, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_solution_derivative_matches_finite_differences(problem):
     u, v, w = problem
     direction = jax.tree.map(lambda x: jnp.asarray(np.random.default_rng(12).normal(size=x.shape)), (u, v, w))
@@ -42,6 +44,7 @@ def test_solution_derivative_matches_finite_differences(problem):
     np.testing.assert_allclose(tangent, (plus - minus) / (2 * h), atol=1e-7)
 
 
+@pytest.mark.slow
 def test_derivative_through_a_vmapped_solve():
     u, v, w = (jnp.asarray(x) for x in wahba_problems(6, n_points=8, noise=0.05, seed=13))
     loss = lambda u: jnp.sum(jax.vmap(_fitted_matrix)(u, v, w) ** 3)
@@ -50,6 +53,7 @@ def test_derivative_through_a_vmapped_solve():
     np.testing.assert_allclose(jax.jacfwd(loss)(u), jax.grad(oracle)(u), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_least_squares_derivative(problem):
     u, v, w = problem
 
@@ -60,6 +64,7 @@ def test_least_squares_derivative(problem):
     np.testing.assert_allclose(jax.jacrev(fitted)(u), jax.jacfwd(wahba_closed_form)(u, v, w), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_derivative_with_respect_to_closed_over_data(problem):
     u, v, w = problem
 
@@ -71,6 +76,7 @@ def test_derivative_with_respect_to_closed_over_data(problem):
     np.testing.assert_allclose(jax.jacfwd(fitted)(1.0), expected, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_differentiating_through_the_iterations_agrees(problem):
     """RecursiveCheckpointAdjoint backpropagates through every solver step; it is slower
     but independent of the implicit function theorem, so it checks it."""
@@ -79,6 +85,7 @@ def test_differentiating_through_the_iterations_agrees(problem):
     np.testing.assert_allclose(unrolled, jax.jacfwd(wahba_closed_form)(u, v, w), atol=1e-8)
 
 
+@pytest.mark.slow
 def test_optimistix_ambient_adjoint_would_be_wrong(problem):
     """Why this adjoint exists (docs/design.md, fact 2): optimistix's differentiates
     grad_q f = 0, which does not hold at the optimum on the sphere of unit quaternions."""
@@ -104,6 +111,7 @@ def _kabsch(p, q):
     return rotation, qc - rotation @ pc
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solve", ["minimise", "least_squares"])
 def test_differentiating_through_the_iterations_past_rotations(solve):
     """The same for SE(3), against the closed-form registration. Newton's 6×6 model

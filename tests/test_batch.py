@@ -66,6 +66,7 @@ def reference():
     return u, v, data, _solve(data, devices=_one_device())
 
 
+@pytest.mark.slow
 def test_wahba_objective_is_the_sum_of_squares():
     u, v = _problems(4, seed=3, points=7)
     weights = np.random.default_rng(4).uniform(0, 2, size=u.shape[:2])
@@ -82,6 +83,7 @@ def test_wahba_objective_is_the_sum_of_squares():
     np.testing.assert_allclose(wahba_cost(mj.SO3.from_matrix(jnp.asarray(rotation)), data), direct, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_equals_vmap_of_minimise_and_the_closed_form(reference):
     u, v, data, sol = reference
     vmapped = jax.jit(jax.vmap(lambda y, d: mj.minimise(wahba_cost, y, d, throw=False)))(
@@ -108,6 +110,7 @@ def test_a_nan_problem_changes_nothing_else(reference):
     np.testing.assert_array_equal(sol.stats["num_steps"][others], clean.stats["num_steps"][others])
 
 
+@pytest.mark.slow
 def test_chunks_give_the_same_answers(reference):
     _, _, data, whole = reference
     # 6 problems in chunks of at most 4: two balanced chunks of 3.
@@ -121,6 +124,7 @@ def test_chunks_give_the_same_answers(reference):
         np.testing.assert_array_equal(chunked.stats["num_steps"][rows], alone.stats["num_steps"])
 
 
+@pytest.mark.slow
 def test_fixed_steps_are_the_while_loop_iterates(reference):
     _, _, data, early = reference
     steps = np.asarray(early.stats["num_steps"])
@@ -138,6 +142,7 @@ def test_fixed_steps_are_the_while_loop_iterates(reference):
     )
 
 
+@pytest.mark.slow
 def test_product_manifold_static_args_and_gradients():
     # y = (rotation, offset t), args = (u, v, scale): f = Σ|u − R v − t|² · scale, with
     # scale a Python float shared by every problem.
@@ -235,6 +240,7 @@ _SHARDED_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sharded_over_four_devices_equals_one_device():
     environment = dict(os.environ)
     environment["XLA_FLAGS"] = (environment.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()

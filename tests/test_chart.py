@@ -47,6 +47,7 @@ def _data(seed):
     return rng.normal(size=(6, 3)), rng.normal(size=(6, 3)), rng.normal(size=(3, 3))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(4))
 def test_value_grad_hessian_against_scipy_finite_differences(seed):
     data = _data(seed)
@@ -61,6 +62,7 @@ def test_value_grad_hessian_against_scipy_finite_differences(seed):
     np.testing.assert_array_equal(H, H.T)
 
 
+@pytest.mark.slow
 def test_value_grad_hessian_at_half_turns_and_identity():
     data = jax.tree.map(jnp.asarray, _data(7))
     for r0 in [Rotation.identity(), Rotation.from_rotvec([np.pi, 0, 0]), Rotation.from_rotvec([0, 0, np.pi - 1e-9])]:
@@ -72,6 +74,7 @@ def test_value_grad_hessian_at_half_turns_and_identity():
         np.testing.assert_allclose(H, H_fd, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_second_order_chart_matches_exact_retraction():
     """The paper's remark after eq. 9: exp to second order gives the same g and H."""
     data = jax.tree.map(jnp.asarray, _data(8))
@@ -118,6 +121,7 @@ _ANGLES = [0.0, 1e-9, 1e-4, 0.5, np.pi - 1e-9, np.pi]
 _AXIS = np.array([0.48, -0.6, 0.64])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("angle", _ANGLES)
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_exp_derivatives_finite_and_accurate(angle, dtype):
@@ -139,6 +143,7 @@ def test_exp_derivatives_finite_and_accurate(angle, dtype):
     np.testing.assert_allclose(jacobian, fd, atol=tolerance)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("angle", _ANGLES)
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])

@@ -34,6 +34,7 @@ def _matrix(seed: int, n: int, log_condition: float, negative: int):
     return 0.5 * (hessian + hessian.T), rng.standard_normal(n) * 10 ** rng.uniform(-3, 3)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(
     seed=st.integers(0, 2**16),
@@ -161,6 +162,7 @@ def _plane_cost(pose, args):
     return jnp.sum(jnp.sum(normals * (pose.apply(p) - q), axis=-1) ** 2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solve", ["batch_minimise", "least_squares"])
 def test_solves_are_those_of_the_spectrum(monkeypatch, solve):
     """The same iterates, steps and verdicts with the factor as with the spectrum alone."""

@@ -98,6 +98,7 @@ def _example():
     return u, v, weights
 
 
+@pytest.mark.slow
 def test_fit_rotations_against_scipy(tmp_path, capsys):
     u, v, weights = _example()
     # 'Weights' (capital W) is not read, and says so.
@@ -156,6 +157,7 @@ def test_fit_rotations_against_scipy(tmp_path, capsys):
     )
 
 
+@pytest.mark.slow
 def test_single_pairs_get_scipys_shortest_rotation(tmp_path, capsys):
     # n = 1: scipy aligns the pair by the shortest rotation, and so does the CLI; the
     # twist about the pair is free, so no row is unique and none has a sensitivity.
@@ -172,6 +174,7 @@ def test_single_pairs_get_scipys_shortest_rotation(tmp_path, capsys):
         np.testing.assert_allclose(out["cost"][i], rssd**2, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_fit_rotations_in_float32_without_weights(tmp_path, capsys):
     u, v, _ = _problems(rows=12, points=3, seed=2)
     np.savez(tmp_path / "in.npz", u=u.astype(np.float32), v=v.astype(np.float32))

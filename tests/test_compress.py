@@ -101,6 +101,7 @@ def _coefficients(y0, data):
     return _compress.fold_terms(terms, 4), x0
 
 
+@pytest.mark.slow
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 2**16), scale=st.floats(0.2, 3.0))
 def test_polynomial_equals_objective_off_the_sphere(seed, scale):
@@ -144,6 +145,7 @@ REDUCED = {
 }
 
 
+@pytest.mark.slow
 @settings(max_examples=15, deadline=None)
 @given(
     moved=st.sampled_from(sorted(MOVED)),
@@ -187,6 +189,7 @@ def test_polynomial_of_objectives_as_written(moved, reduced, n, residual, seed):
     np.testing.assert_allclose(grad, expected_grad, rtol=1e-9, atol=1e-10 * float(np.max(scale)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "fn, weights",
     [
@@ -215,6 +218,7 @@ def test_one_off_work_grows_like_the_moments(fn, weights):
 # -- the compressed path against the plain one and the closed form ----------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [20, 500])
 def test_direct_wahba_matches_plain_and_svd(n):
     data = problem(n, seed=n)
@@ -228,6 +232,7 @@ def test_direct_wahba_matches_plain_and_svd(n):
     assert compressed.stats["num_steps"] == plain.stats["num_steps"]
 
 
+@pytest.mark.slow
 def test_weighted_wahba_matches_svd():
     data = problem(30, seed=3, weights=True)
     sol = solve(weighted, data, True)
@@ -235,6 +240,7 @@ def test_weighted_wahba_matches_svd():
     assert angle_between(np.asarray(sol.value.as_matrix()), svd) < 1e-9
 
 
+@pytest.mark.slow
 def test_eq5_maximised_matches_plain():
     u, v = problem(15, seed=4)
     start = mj.SO3.exp(jnp.array([0.3, -0.2, 0.1]))
@@ -259,6 +265,7 @@ def exact(fn, y0, args) -> bool:
     return found[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", ["se3", "product"])
 def test_point_to_plane_registration(point):
     """Σ (nᵢ · (R pᵢ + t − qᵢ))² on SE(3), or on (SO3, R³): a quartic in 7 leaves."""
@@ -295,6 +302,7 @@ def test_point_to_plane_registration(point):
 # -- derivatives with respect to the data -----------------------------------------------
 
 
+@pytest.mark.slow
 def test_derivatives_match_plain_and_finite_differences():
     u, v = problem(25, seed=6)
 
@@ -314,6 +322,7 @@ def test_derivatives_match_plain_and_finite_differences():
 # -- the fallback -----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_non_polynomial_objectives_fall_back():
     data = problem(20, seed=8)
     assert not exact(geman_mcclure, mj.SO3.identity(dtype=jnp.float64), data)
@@ -331,6 +340,7 @@ def test_other_non_polynomial_objectives_are_not_compressed():
     assert not exact(lambda r, d: jnp.sum((d[0] - r.apply(d[1])) ** 3), mj.SO3.identity(dtype=jnp.float64), problem(20))
 
 
+@pytest.mark.slow
 def test_small_objectives_are_left_alone():
     """The automatic choice keeps a three-point objective as written (it is cheaper)."""
     from manifold_jax.objectives import wahba_cost, wahba_data
@@ -342,6 +352,7 @@ def test_small_objectives_are_left_alone():
     assert compressible(direct, mj.SO3.identity(dtype=jnp.float64), (u, v), 3)
 
 
+@pytest.mark.slow
 def test_has_aux_is_not_compressed():
     data = problem(20)
     sol = mj.minimise(lambda r, d: (direct(r, d), r.wxyz), mj.SO3.identity(dtype=jnp.float64), data, has_aux=True)
@@ -351,6 +362,7 @@ def test_has_aux_is_not_compressed():
 # -- under jit and vmap -----------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_batch_under_jit_matches_plain_and_svd():
     u, v, _ = wahba_problems(6, 40, seed=10)
     u, v = jnp.asarray(u), jnp.asarray(v)

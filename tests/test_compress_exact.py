@@ -89,6 +89,7 @@ def leaves_objective(fn, data):
     return lambda x: fn(mj.SO3(x), data)
 
 
+@pytest.mark.slow
 @settings(max_examples=60)
 @given(
     base=st.sampled_from(sorted(_BASES)),
@@ -121,6 +122,7 @@ def test_compression_keeps_the_objective_it_compresses(base, maps, seed):
         np.testing.assert_allclose(np.asarray(grad_c), np.asarray(grad), atol=1e-9 * scale)
 
 
+@pytest.mark.slow
 def test_the_reproducers_of_the_hostile_search_solve_as_written():
     """Each reproducer: the default solve equals the plain one, `successful` or not alike,
     and reports the objective's own value at its solution."""
@@ -188,6 +190,7 @@ def test_graph_sized_points_are_refused_before_any_analysis(monkeypatch):
     assert not _compress.decide(lambda y, a: jnp.sum(y.translation**2), poses, None, 120)
 
 
+@pytest.mark.slow
 def test_float32_is_compressed_only_when_asked():
     u, v = wahba_data(500, dtype=jnp.float32)
     y0 = mj.SO3.identity(dtype=jnp.float32)
@@ -199,6 +202,7 @@ def test_float32_is_compressed_only_when_asked():
     assert float(sol.stats["value"]) > 0
 
 
+@pytest.mark.slow
 def test_an_interpreter_defect_warns_once_and_solves_as_written(monkeypatch):
     def broken(*args, **kwargs):
         raise RuntimeError("a defect of a rule")
@@ -215,6 +219,7 @@ def test_an_interpreter_defect_warns_once_and_solves_as_written(monkeypatch):
     np.testing.assert_allclose(np.abs(sol.value.wxyz @ plain.value.wxyz), 1.0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_a_disagreeing_compression_is_not_successful(monkeypatch):
     """The check at the solution: a compression that changed the objective (simulated by
     perturbing its constant term) withdraws `successful` and says so with throw=True."""

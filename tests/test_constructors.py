@@ -161,6 +161,7 @@ def test_zero_is_refused_and_tiny_is_not():
     np.testing.assert_allclose(_from_quaternion(np.array([0.0, 0.0, 1e-20, 0.0], np.float32)), [0, 0, 1, 0])
 
 
+@pytest.mark.slow
 def test_projecting_a_matrix_with_inf_never_hangs():
     # LAPACK's SVD iterates forever on some matrices with an inf: run it where a
     # hang is a timeout, eagerly, under jit, and in a batch where one matrix is bad.

@@ -158,6 +158,7 @@ _jacobian = jax.jit(jax.vmap(jax.jacfwd(moved_log, 2), (0, 0, None)))
 _hessian = jax.jit(jax.vmap(jax.hessian(squared_log, 2), (0, 0, None)))
 
 
+@pytest.mark.slow
 def test_se3_log_derivatives_match_finite_differences():
     rng = np.random.default_rng(7)
     axes = rng.normal(size=(len(ANGLES), 3))
@@ -182,6 +183,7 @@ def test_se3_log_derivatives_match_finite_differences():
 # -- costs ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_pose_graph_cost_matches_the_matrix_logarithm(seed):
     _, graph, _, measured, info = pose_problem(seed)
@@ -262,6 +264,7 @@ def rotation_derivatives(point, graph):
     return chart, ambient
 
 
+@pytest.mark.slow
 def test_zero_residual_has_finite_derivatives():
     truth, graph, _ = rotation_problem(5, k=8, extra=6)
     chart, ambient = rotation_derivatives(mj.SO3.from_scipy(truth), graph)
@@ -274,6 +277,7 @@ def test_zero_residual_has_finite_derivatives():
         assert np.all(np.isfinite(np.asarray(ambient[kind]))), kind
 
 
+@pytest.mark.slow
 def test_pose_graph_zero_residual_has_finite_derivatives():
     _, graph, poses, _, _ = pose_problem(2, k=7, extra=5)
     g, h = jax.jit(functools.partial(chart_derivatives, pose_graph_cost))(poses, graph)
@@ -283,6 +287,7 @@ def test_pose_graph_zero_residual_has_finite_derivatives():
     assert eigenvalues[:6].max() < 1e-8 and eigenvalues[6] > 1e-3
 
 
+@pytest.mark.slow
 def test_noisy_rotation_averaging_solves_to_a_stationary_point():
     truth, graph, _ = rotation_problem(6, k=6, extra=8, noise=0.05)
     start = chordal_initialisation(graph)
@@ -312,6 +317,7 @@ def test_noisy_rotation_averaging_solves_to_a_stationary_point():
 # -- graphs ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(k=st.integers(2, 40), extra=st.integers(0, 120), seed=st.integers(0, 2**16))
 def test_block_colouring_is_a_proper_colouring(k, extra, seed):
@@ -327,6 +333,7 @@ def test_block_colouring_is_a_proper_colouring(k, extra, seed):
     assert one_hot.shape[0] <= degree.max() + 1  # greedy's bound
 
 
+@pytest.mark.slow
 def test_block_colouring_gives_the_exact_blocks_and_the_same_solve():
     """With the colouring the operator path's diagonal blocks are those of the dense
     chart Hessian; the solve ends at the same minimum, successful."""

@@ -47,6 +47,7 @@ def _fit(u, v, s=1.0, **kwargs):
     return mj.least_squares(_residual, mj.SO3.identity(), data, **kwargs)
 
 
+@pytest.mark.slow
 def test_gauss_newton_covariance_is_closed_form():
     """least_squares on residuals u − R v: H = JᵀJ = Σ(|v|²I − vvᵀ) exactly, so
     Laplace on whitened residuals is σ²(Σ…)⁻¹, and the residual scale uses the
@@ -114,6 +115,7 @@ def _finite_difference_hessian(wxyz, translation, p, q, h=1e-4) -> np.ndarray:
     return hessian
 
 
+@pytest.mark.slow
 def test_laplace_covariance_of_a_jaxlie_maximum_against_finite_differences():
     """A log-likelihood −Σ log(1 + |q − (R p + t)|²) (Cauchy noise), written in jaxlie
     and maximised from a jaxlie.SE3: the covariance with `maximised=True` is the
@@ -139,6 +141,7 @@ def test_laplace_covariance_of_a_jaxlie_maximum_against_finite_differences():
     )
 
 
+@pytest.mark.slow
 def test_batch_covariance_is_the_wahba_hessian_inverse():
     """batch_minimise on Σ w|u − R v|² (Newton: the full Hessian), B = 4: Laplace is
     H⁻¹ and the residual scale 2f/(m − 3)·H⁻¹, with H in closed form at the SVD solution."""
@@ -194,6 +197,7 @@ def _many_rotations_cost(rotations, data):
     return jnp.sum((u - rotations[:, None].apply(v)) ** 2)
 
 
+@pytest.mark.slow
 def test_covariance_of_an_operator_path_solution():
     """Above the operator threshold the solution has no sol.stats['hessian']: the error
     says to pass fn and args, and with them Σ is the pseudo-inverse of the closed-form

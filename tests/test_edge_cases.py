@@ -34,6 +34,7 @@ def _assert_finite_optimum(sol, max_steps=256):
 # -- 1. NaN and inf ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_nonfinite_start_is_reported_and_raises(bad):
     data = tuple(x[0] for x in wahba_problems(1, seed=20))
@@ -44,6 +45,7 @@ def test_nonfinite_start_is_reported_and_raises(bad):
         mj.minimise(wahba_cost, y0, jax.tree.map(jnp.asarray, data))
 
 
+@pytest.mark.slow
 def test_nonfinite_problems_do_not_touch_the_rest_of_a_batch():
     u, v, w = wahba_problems(10, seed=21)
     clean = jax.vmap(_solve)((u, v, w))
@@ -64,6 +66,7 @@ def _rotated(v, seed=22):
     return Rotation.random(random_state=seed).apply(np.array(v))  # pyright: ignore[reportCallIssue]  # scipy takes random_state (RandomState stream) by a decorator its annotation omits
 
 
+@pytest.mark.slow
 def test_collinear_vectors():
     """The rotation about the common axis is undetermined: any point on that circle is
     optimal; the solver must stop there, finite, with the flat direction reported."""
@@ -75,6 +78,7 @@ def test_collinear_vectors():
     assert abs(float(sol.stats["min_eigenvalue"])) < 1e-8  # the undetermined direction
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "name, u, v, w",
     [
@@ -90,6 +94,7 @@ def test_degenerate_problems_stop_finite_at_an_optimum(name, u, v, w):
     assert float(sol.stats["min_eigenvalue"]) > -1e-10
 
 
+@pytest.mark.slow
 def test_gradient_of_a_degenerate_solve_is_finite():
     axis = np.array([0.0, 0.0, 1.0])
     v = jnp.asarray(np.outer(np.random.default_rng(25).normal(size=6), axis))
@@ -103,6 +108,7 @@ def test_gradient_of_a_degenerate_solve_is_finite():
 # -- 5. No NaN anywhere near θ = 0 and θ = π -------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("angle", [0.0, 1e-9, np.pi - 1e-9, np.pi])
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_solve_and_its_gradient_clean_under_debug_nans(angle, sign):
@@ -138,6 +144,7 @@ def test_quaternion_norm_after_many_retractions(dtype, tolerance):
 # -- 7. float32 end to end, and narrower floats ------------------------------------------
 
 
+@pytest.mark.slow
 def test_float32_end_to_end_without_x64():
     """In a fresh process with JAX's default (x64 off): ≥ 99.9 % within 1e-3 rad."""
     script = textwrap.dedent(
@@ -184,6 +191,7 @@ def test_objective_must_be_scalar():
 # -- 8. Property-based: the solve against the closed form ---------------------------------
 
 
+@pytest.mark.slow
 @settings(max_examples=30, deadline=None)
 @given(
     axis=st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda a: np.linalg.norm(a) > 1e-3),

@@ -69,6 +69,7 @@ def _hard_symmetric(rng, n: int, kind: int) -> np.ndarray:
     return np.diag(rng.normal(size=n)) if kind == 4 else np.zeros((n, n))
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None, derandomize=True)
 @given(n=st.integers(1, JACOBI_MAX_SIZE).filter(lambda n: n != 3), kind=st.integers(0, 5), seed=st.integers(0, 2**16))
 def test_jacobi_matches_lapack(n, kind, seed):
@@ -105,6 +106,7 @@ def test_jacobi_in_float32_and_the_lm_solve():
     np.testing.assert_allclose(x, np.linalg.solve(spd, b[..., None])[..., 0], rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow
 @settings(max_examples=30, deadline=None, derandomize=True)
 @given(n=st.integers(2, JACOBI_MAX_SIZE), seed=st.integers(0, 2**16))
 def test_derivatives_match_finite_differences(n, seed):

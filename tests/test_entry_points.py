@@ -6,6 +6,7 @@ import inspect
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import manifold_jax as mj
 
@@ -28,6 +29,7 @@ def _eq5(r, data):
     return jnp.sum(jnp.sum(u * r.apply(v), axis=-1) ** 2)
 
 
+@pytest.mark.slow
 def test_multistart_compress_is_the_plain_answer():
     """compress=True reaches multistart (eq. 5 is a quartic of the quaternion): the
     maximum found is compress=False's, and the user's objective at the returned

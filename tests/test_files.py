@@ -91,6 +91,7 @@ def test_g2o_write_refuses_an_output_that_is_not_a_regular_file(tmp_path, kind):
     assert sorted(os.listdir(tmp_path)) == before
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dangling", [False, True])
 def test_a_symbolic_link_is_followed(tmp_path, capsys, dangling):
     # The file the link names is replaced (or created) and the link stays a link.

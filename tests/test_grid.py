@@ -43,6 +43,7 @@ def _cases():
             yield pytest.param(solver, problem, id=f"{solver.name}-{problem.name}", marks=marks)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("solver", "problem"), list(_cases()))
 def test_fit(solver, problem):
     instances = problem.make(problem.seed, SIZE)
@@ -56,6 +57,7 @@ def test_fit(solver, problem):
     assert np.all(error <= TOLERANCE), error
 
 
+@pytest.mark.slow
 def test_pytree_residual():
     """`mj.least_squares` takes a residual that is any pytree of arrays (its docstring):
     a Wahba fit with its residual split into a dict matches the closed form."""

@@ -295,6 +295,7 @@ def test_multistart_refuses_starts_that_are_not_a_batch(starts):
     assert "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_multistart_batched_refuses_one_problem_and_takes_a_batch():
     with pytest.raises(ValueError, match=r"^multistart: with batched=True every array in args needs a leading axis"):
         mj.multistart(_cost, mj.SO3.covering(4), (_U, _W), batched=True)

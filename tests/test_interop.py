@@ -39,6 +39,7 @@ def _scipy_matrices(wxyz: np.ndarray) -> np.ndarray:
 # -- scipy --------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_from_scipy_matches_scipy_matrices():
     wxyz = _hard_quaternions()
     scipy_rotations = Rotation.from_quat(np.roll(wxyz, -1, axis=-1))
@@ -133,6 +134,7 @@ def _jaxlie_wahba(rotation, data):
     return jnp.sum(w * jnp.sum((u - v @ rotation.as_matrix().T) ** 2, axis=-1))
 
 
+@pytest.mark.slow
 def test_minimise_takes_and_returns_jaxlie_under_jit_and_jvp():
     """From a jaxlie start (near a half turn from it): the objective sees jaxlie
     objects, the solution is a jaxlie.SO3 at the SVD solution, and its derivative
@@ -160,6 +162,7 @@ def test_minimise_takes_and_returns_jaxlie_under_jit_and_jvp():
     np.testing.assert_allclose(np.asarray(derivative), (closed(h) - closed(-h)) / (2 * h), rtol=0, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_least_squares_over_a_pytree_with_jaxlie_se3():
     """A similarity fit q ≈ e^σ (R p + t) over {pose: jaxlie.SE3, log_scale}: Umeyama."""
     rng = np.random.default_rng(14)
@@ -183,6 +186,7 @@ def test_least_squares_over_a_pytree_with_jaxlie_se3():
     np.testing.assert_allclose(fitted_scale * np.asarray(pose.translation()), translation, rtol=0, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_batch_minimise_with_jaxlie_compiles_once():
     u, v, w = wahba_problems(8, seed=16, near_pi=2)
     traces = []
@@ -204,6 +208,7 @@ def test_batch_minimise_with_jaxlie_compiles_once():
     assert np.all(angle_between(np.asarray(sol.value.as_matrix()), wahba_closed_form(2 * u, v, w)) < 1e-9)
 
 
+@pytest.mark.slow
 def test_multistart_with_jaxlie_starts():
     if not hasattr(mj, "multistart"):
         pytest.skip("mj.multistart is not in this checkout")

@@ -126,6 +126,7 @@ def _ceres_corrected_model(residual, jacobian, rho, sizes):
     return grad, hessian
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "loss",
     [L.Huber(0.3), L.Cauchy(0.3), L.GemanMcClure(0.3), L.TruncatedQuadratic(0.6), _Convex()],
@@ -178,6 +179,7 @@ def _residual(r, data):
     return u - r.apply(v)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("kind", "solver"), [("huber", None), ("cauchy", mj.Newton())], ids=["LM-huber", "Newton-cauchy"]
 )
@@ -209,6 +211,7 @@ def test_matches_scipy_robust_least_squares(kind, solver):
     np.testing.assert_allclose(sol.stats["value"], reference.cost, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_graduated_recovers_the_truth_under_vmap_and_jit():
     # Seeded outlier sets (20 pairs, noise 0.01), every fit from the identity: 100
     # problems with 20 % outliers and 100 with 50 %. A local Geman–McClure solve from
@@ -233,6 +236,7 @@ def test_graduated_recovers_the_truth_under_vmap_and_jit():
         assert rate50 >= 0.98, (name, rates)
 
 
+@pytest.mark.slow
 def test_derivative_through_a_robust_solve():
     # d(fitted rotation)/d(u) by the implicit adjoint of the final solve (LM with the
     # loss), against central differences of the whole graduated solve, stages included.

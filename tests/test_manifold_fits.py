@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+import pytest
 from scipy.spatial.transform import Rotation
 from wahba import angle_between, pca_line, umeyama
 
@@ -32,6 +33,7 @@ def _solve_all(solve, *data):
 # -- S²: the Rayleigh quotient --------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_rayleigh_quotient_gives_top_eigenvector():
     """max vᵀAv over S² is the top eigenvector. The other critical points, the other
     eigenvectors, are a saddle and a minimum: starts exactly there test the safeguard."""
@@ -59,6 +61,7 @@ def test_rayleigh_quotient_gives_top_eigenvector():
 # -- Line3: orthogonal regression -----------------------------------------------------
 
 
+@pytest.mark.slow
 def test_line_fit_is_pca():
     """The line minimising Σ (perpendicular distance)² passes through the centroid along
     the top principal direction; from random starting lines, by Levenberg–Marquardt on
@@ -87,6 +90,7 @@ def test_line_fit_is_pca():
 # -- SE(3): registration and camera pose ---------------------------------------------
 
 
+@pytest.mark.slow
 def test_registration_is_kabsch():
     """Point-to-point registration from the identity by safeguarded Newton, uniform
     random true rotations, noisy correspondences: the Kabsch solution. (From the
@@ -109,6 +113,7 @@ def test_registration_is_kabsch():
     assert np.all(np.asarray(sol.stats["min_eigenvalue"]) > 0)  # a minimum, not a saddle
 
 
+@pytest.mark.slow
 def test_camera_pose_from_exact_projections():
     """The paper's motivating problem: a camera pose from known 3-D points and their
     exact pinhole images, from a start 0.2 rad and 0.3 units off. The true pose is a
@@ -145,6 +150,7 @@ def test_camera_pose_from_exact_projections():
 # -- a product: similarity transform --------------------------------------------------
 
 
+@pytest.mark.slow
 def test_similarity_fit_over_product_is_umeyama():
     """min Σ|q − (e^σ R p + t)|² over the product (SO3, σ, t) of a rotation, a log-scale
     (a 0-d array) and a translation, from the identity: Umeyama's closed form."""

@@ -48,6 +48,7 @@ def _dense_blocks(cost, y, args, d, anchor):
     return np.stack([inverse[k * d : (k + 1) * d, k * d : (k + 1) * d] for k in range(n // d)])
 
 
+@pytest.mark.slow
 @settings(max_examples=8, deadline=None, derandomize=True)
 @given(
     num_nodes=st.sampled_from([3, 6]),
@@ -70,6 +71,7 @@ def test_pose_graph_blocks_are_those_of_the_dense_inverse(num_nodes, seed, ancho
     assert np.all(blocks[wanted == anchor] == 0)
 
 
+@pytest.mark.slow
 def test_rotation_graph_blocks_and_the_full_inverse_without_a_gauge():
     """Rotations (d = 3) of a rotation-averaging graph relative to an anchor; and an
     objective with no gauge (every vertex also pulled towards a rotation of its own,
@@ -96,6 +98,7 @@ def test_rotation_graph_blocks_and_the_full_inverse_without_a_gauge():
     np.testing.assert_allclose(np.asarray(mj.marginal_covariances(anchored, y)), expected, rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_pose_graph_blocks_match_gtsam():
     """GTSAM's marginals with a tight prior on the anchor, at GTSAM's own optimum; its
     Pose3 chart is (ω, v) with v in the body frame, t = R v to first order, so the
@@ -122,6 +125,7 @@ def test_pose_graph_blocks_match_gtsam():
     assert np.abs(ours[0]).max() == 0 and np.abs(marginals.marginalCovariance(0)).max() < 1e-15
 
 
+@pytest.mark.slow
 def test_refusals():
     graph, edges, y, truth = _pose_problem(4, 1)
     with pytest.raises(ValueError, match="gauge freedom"):

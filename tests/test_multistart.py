@@ -42,6 +42,7 @@ def _starts(kind, k, dtype=jnp.float64):
     return np.asarray(mj.Line3.covering(k, dtype=dtype).direction)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["SO3", "S2", "Line3"])
 def test_covering_gap_within_documented_radius(kind):
     """No point of a dense uniform sample is farther from its nearest start than the
@@ -141,6 +142,7 @@ def _brute_force_eq5(u, v, starts=500, seed=0):
     return -min(min(polished), values.min())
 
 
+@pytest.mark.slow
 def test_eq5_multistart_reaches_the_brute_force_maximum():
     u, v = _eq5_problems(8, seed=5)
     starts = mj.SO3.covering(24, dtype=jnp.float64)
@@ -166,6 +168,7 @@ def similarity_cost(y, data):
     return jnp.sum((q - scale * rotation.apply(p) - translation) ** 2)
 
 
+@pytest.mark.slow
 def test_similarity_with_a_raw_scale_is_umeyama():
     """From (identity, 1, 0) alone about 1 fit in 7 ends at s < 0 with the rotation
     off by π (a true local minimum); from a covering of 4 rotations none does."""
@@ -191,6 +194,7 @@ def test_similarity_with_a_raw_scale_is_umeyama():
 # -- other manifolds, maximise -------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_maximise_on_s2_is_the_top_eigenvector():
     """max vᵀAv over S² from S2.covering(6): the top eigenvector (numpy's eigh)."""
     rng = np.random.default_rng(4)
@@ -213,6 +217,7 @@ def wahba():
     return jnp.asarray(u[0]), jnp.asarray(v[0]), jnp.asarray(w[0])
 
 
+@pytest.mark.slow
 def test_a_nan_start_returns_the_best_of_the_others(wahba):
     solve = jax.jit(lambda starts, d: mj.multistart(wahba_cost, starts, d, throw=False))
     starts = mj.SO3.covering(8, dtype=jnp.float64)
@@ -237,6 +242,7 @@ def test_a_nan_start_returns_the_best_of_the_others(wahba):
 # -- derivatives ---------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_derivative_through_multistart_matches_the_closed_form(wahba):
     """d(solution)/d(u) through multistart (chunks of 3 of 8 starts, reverse mode) against
     central finite differences of the SVD solution, which is independent of the solver."""

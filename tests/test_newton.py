@@ -31,6 +31,7 @@ def iterates(solver, fn, y0, args, steps):
     return history
 
 
+@pytest.mark.slow
 def test_wahba_reaches_the_closed_form_from_the_identity():
     """≥ 10³ uniform random true rotations plus 50 within 1e-3 of π: 100 % global."""
     data = wahba_problems(1050, near_pi=50, seed=0)
@@ -43,6 +44,7 @@ def test_wahba_reaches_the_closed_form_from_the_identity():
     assert np.max(sol.stats["num_steps"]) <= 15
 
 
+@pytest.mark.slow
 def test_wahba_float32():
     data = wahba_problems(1000, near_pi=20, seed=1)
     sol = _solve_batch(data, dtype=jnp.float32)
@@ -52,6 +54,7 @@ def test_wahba_float32():
     assert np.all(sol.result == optx.RESULTS.successful)
 
 
+@pytest.mark.slow
 def test_pure_step_finds_saddles_that_the_safeguard_avoids():
     """docs/design.md fact 1, reproduced: the paper's step is not globally reliable."""
     data = wahba_problems(300, seed=2)
@@ -67,6 +70,7 @@ def _paper_objective(rotation, data):
     return jnp.sum(jnp.einsum("ni,ni->n", u, rotation.apply(v)) ** 2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(5))
 def test_paper_example_maximise(seed):
     rng = np.random.default_rng(seed)
@@ -83,6 +87,7 @@ def test_paper_example_maximise(seed):
     assert sol.stats["max_eigenvalue"] < 0  # a maximum
 
 
+@pytest.mark.slow
 def test_quadratic_convergence():
     data = jax.tree.map(jnp.asarray, wahba_problems(1, noise=0.05, seed=3))
     data = jax.tree.map(lambda x: x[0], data)
@@ -97,6 +102,7 @@ def test_quadratic_convergence():
         assert e[k + 1] <= 10 * e[k] ** 2
 
 
+@pytest.mark.slow
 def test_pure_step_reproduces_the_paper():
     """Same iterates as a hand-written loop ω = −H⁻¹g, R ← R·exp(J(ω)) (eqs. 3, 4)."""
     data = jax.tree.map(lambda x: jnp.asarray(x[0]), wahba_problems(1, seed=4))
@@ -113,6 +119,7 @@ def test_pure_step_reproduces_the_paper():
         np.testing.assert_allclose(proposed.as_matrix(), y.as_matrix(), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_least_squares_agrees_with_newton():
     data = wahba_problems(50, seed=5)
     newton = _solve_batch(data)
@@ -136,6 +143,7 @@ def test_least_squares_agrees_with_newton():
             assert np.max(angles[at_minimum & (angles < 1.0)], initial=0) < 1e-6
 
 
+@pytest.mark.slow
 def test_optimistix_entry_point_and_stats():
     data = jax.tree.map(lambda x: jnp.asarray(x[0]), wahba_problems(1, seed=6))
     sol = optx.minimise(wahba_cost, mj.Newton(), mj.SO3.identity(dtype=jnp.float64), data, adjoint=mj.ImplicitAdjoint())
@@ -147,6 +155,7 @@ def test_optimistix_entry_point_and_stats():
     assert sol.stats["hessian"].shape == (3, 3)
 
 
+@pytest.mark.slow
 def test_steps_stay_inside_the_chart():
     data = jax.tree.map(lambda x: jnp.asarray(x[0]), wahba_problems(1, seed=7, near_pi=1, noise=0.0))
     history = iterates(mj.Newton(), wahba_cost, mj.SO3.identity(dtype=jnp.float64), data, 10)
@@ -154,6 +163,7 @@ def test_steps_stay_inside_the_chart():
         assert float(jnp.linalg.norm(state.proposed)) <= mj.SO3.max_step + 1e-12
 
 
+@pytest.mark.slow
 def test_vmap_failures_are_per_problem_and_throw_raises():
     u, v, w = wahba_problems(8, seed=8)
     u[3, 0, 0] = np.nan

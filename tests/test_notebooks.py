@@ -77,6 +77,7 @@ def test_notebook_matches_its_source(path):
             assert cell.outputs == [] and cell.execution_count is None, f"{path.name} is committed with outputs."
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_runs(path, this_interpreter_kernel):
     notebook = nbformat.read(path, as_version=4)

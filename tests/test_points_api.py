@@ -86,6 +86,7 @@ def test_indexing_refusals_and_tracing():
 # -- repr -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_repr_of_points():
     r = mj.SO3.exp(jnp.array([0.0, 0.0, np.pi / 2]))
     text = repr(r)
@@ -160,6 +161,7 @@ def test_scipy_mean_compare_axis():
     _same_rotation(mj.SO3.from_quaternion(jnp.asarray(q)).mean(), everything, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_scipy_mean_input_validation():
     r = mj.SO3.from_quaternion(jnp.eye(4))
     with pytest.raises(ValueError, match="non-negative"):
@@ -187,6 +189,7 @@ def test_scipy_mean_input_validation():
 _geodesic = jax.jit(lambda r, w: mj.geodesic_mean(r, w, throw=False))
 
 
+@pytest.mark.slow
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), spread=st.floats(0.01, 1.0))
 def test_geodesic_mean_is_stationary_in_scipy(seed, spread):
@@ -204,6 +207,7 @@ def test_geodesic_mean_is_stationary_in_scipy(seed, spread):
     assert spread_of(mean) <= spread_of(theirs.mean(weights=weights)) + 1e-12
 
 
+@pytest.mark.slow
 def test_geodesic_mean_about_one_axis_is_the_mean_angle():
     angles = np.array([0.9, -0.2, 0.4, 1.3])
     weights = np.array([1.0, 2.0, 0.5, 1.0])

@@ -32,6 +32,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 _SCRIPT = textwrap.dedent(
     """
     import re
@@ -169,6 +171,7 @@ _SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_edges_sharded_over_four_devices_equal_one_device():
     environment = dict(os.environ)
     environment["XLA_FLAGS"] = (environment.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()

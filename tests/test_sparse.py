@@ -84,6 +84,7 @@ def dense(rows, columns, values, n):
 # -- the sparse model against the dense chart Hessian -------------------------------------
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=st.integers(0, 2**31 - 1), num_nodes=st.integers(3, MAX_VERTICES), extra=st.integers(0, 4))
 def test_pose_graph_sparse_hessian_is_the_dense_chart_hessian(seed, num_nodes, extra):
@@ -97,6 +98,7 @@ def test_pose_graph_sparse_hessian_is_the_dense_chart_hessian(seed, num_nodes, e
     )
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(
     seed=st.integers(0, 2**31 - 1),
@@ -124,6 +126,7 @@ def _mixed_edge(vertex_i, vertex_j, data):
     return jnp.sum(u**2) + jnp.sum(jnp.sin(x_i * x_j)) + (x_i @ x_j) ** 2
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=st.integers(0, 2**31 - 1), num_nodes=st.integers(3, MAX_VERTICES), extra=st.integers(0, 4))
 def test_pytree_vertices_follow_the_flat_tangent_layout(seed, num_nodes, extra):
@@ -219,6 +222,7 @@ def _relative_poses(poses: mj.SE3) -> np.ndarray:
     return np.linalg.inv(matrices[0]) @ matrices
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_pose_graph_solve_is_gtsams_minimum(seed):
     gtsam = pytest.importorskip("gtsam")
@@ -239,6 +243,7 @@ def test_pose_graph_solve_is_gtsams_minimum(seed):
     np.testing.assert_allclose(_relative_poses(sol.value), gtsam_relative, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [3, 4])
 def test_pose_graph_solve_is_the_dense_solves_minimum(seed):
     graph, start = random_pose_graph(seed, SOLVE_VERTICES, SOLVE_EXTRA)
@@ -249,6 +254,7 @@ def test_pose_graph_solve_is_the_dense_solves_minimum(seed):
     assert int(sol.stats["damping"]) == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_rotation_averaging_solve_is_gtsams_minimum(seed):
     gtsam = pytest.importorskip("gtsam")
@@ -274,6 +280,7 @@ def test_rotation_averaging_solve_is_gtsams_minimum(seed):
     np.testing.assert_allclose(factors.error(values(sol.value)), factors.error(result), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_chordal_rotation_averaging_is_the_dense_solves_minimum():
     graph, start = random_rotation_graph(5, SOLVE_VERTICES, SOLVE_EXTRA)
     cost = lambda y, g: rotation_averaging_cost(y, g, kind="chordal")
@@ -282,6 +289,7 @@ def test_chordal_rotation_averaging_is_the_dense_solves_minimum():
     np.testing.assert_allclose(cost(sol.value, graph), cost(dense_sol.value, graph), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_no_evidence_no_success():
     """`successful` needs the factorisation at λ = 0: a graph of two components has a
     gauge freedom per component, which the anchor's Schur complement cannot see, so H's
@@ -304,6 +312,7 @@ def test_no_evidence_no_success():
         sparse_minimise(unbounded, jnp.ones((3, 2)))
 
 
+@pytest.mark.slow
 def test_consistent_graph_is_a_proven_minimum_at_zero_cost():
     """Exact measurements: the minimum is the truth up to the gauge, at cost 0, and the
     six gauge directions are S's null space (no prior needed)."""
@@ -320,6 +329,7 @@ def test_consistent_graph_is_a_proven_minimum_at_zero_cost():
     np.testing.assert_allclose(_relative_poses(sol.value), _relative_poses(truth), atol=1e-8)
 
 
+@pytest.mark.slow
 def test_under_jit_and_in_float32():
     graph, start = random_pose_graph(10, SOLVE_VERTICES, SOLVE_EXTRA)
     edges = pose_graph_edges(graph)
@@ -403,6 +413,7 @@ def test_memory_is_linear_in_the_edges(tmp_path):
     assert added[4000] - added[1000] < 3 * added[1000], added
 
 
+@pytest.mark.slow
 def test_a_failed_factorisation_is_damped_and_the_minimum_still_proven():
     """Distance terms ((xᵢ − xⱼ)² − 1)² along a chain of points on a line, started
     within 0.05 of each other: there every edge's curvature 12d² − 4 is negative, so H

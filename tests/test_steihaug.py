@@ -186,6 +186,7 @@ def _solve_dense(y0, data):
     return mj.minimise(chordal_cost, y0, data, solver=mj.Newton(hessian="dense"), throw=False, compress=False)
 
 
+@pytest.mark.slow
 def test_hvp_and_blocks_against_the_dense_hessian():
     _, data = _rotation_averaging(6, seed=1, noise=0.1)
     y = mj.SO3.exp(jnp.asarray(np.random.default_rng(0).normal(size=(6, 3))))
@@ -215,6 +216,7 @@ def test_hvp_and_blocks_against_the_dense_hessian():
     np.testing.assert_allclose(lowest @ (hessian @ lowest), eigenvalues[0], atol=1e-9 * eigenvalues[-1])
 
 
+@pytest.mark.slow
 def test_operator_and_dense_reach_the_same_minimum():
     truth, data = _rotation_averaging(20, seed=2, noise=0.05)
     y0 = mj.SO3.from_matrix(jnp.asarray(truth)) @ mj.SO3.exp(
@@ -238,6 +240,7 @@ def test_operator_and_dense_reach_the_same_minimum():
     assert _up_to_gauge(np.asarray(sol.value.as_matrix()), truth) < 1e-8
 
 
+@pytest.mark.slow
 def test_large_problem_never_forms_the_hessian():
     """K = 400 rotations (n = 1200, a dense H of 1.44·10⁶ entries), chosen
     automatically, in memory linear in n: no leaf of the state is larger than 4K."""
@@ -262,6 +265,7 @@ def test_large_problem_never_forms_the_hessian():
     assert sol.stats["grad_norm"] < 1e-6
 
 
+@pytest.mark.slow
 def test_auto_stays_dense_under_vmap_of_small_problems():
     truth, data = _rotation_averaging(3, seed=7, noise=0.05)
     batch = jax.tree.map(lambda x: jnp.stack([x, x]), data)
@@ -278,6 +282,7 @@ def test_auto_stays_dense_under_vmap_of_small_problems():
 # -- the implicit adjoint on the operator path --------------------------------------
 
 
+@pytest.mark.slow
 def test_gradient_through_an_operator_solve():
     """d(solution)/d(data) by lineax CG on v ↦ H v, against the dense SVD and
     central differences; an anchor on R_0 removes the gauge."""
@@ -308,6 +313,7 @@ def test_gradient_through_an_operator_solve():
     np.testing.assert_allclose(operator, difference, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_a_saddle_outside_the_gradients_krylov_space_is_left():
     """f = Σ aᵢxᵢ² + xᵢ⁴ + bᵀx with b zero where a < 0: from x = 0, CG on g's Krylov
     space never sees the negative curvature; the Lanczos check does, and the step

@@ -33,6 +33,7 @@ def _ok(sol):
 # -- 1. Scale: the objective times c > 0 has the same minimiser ------------------------
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None)
 @given(
     seed=st.integers(0, 2**16),
@@ -58,6 +59,7 @@ def test_trust_region_step_ignores_the_scale_of_the_model(seed, dtype, exponent)
     np.testing.assert_allclose(scaled, reference, rtol=tolerance, atol=tolerance * radius)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "dtype, exponents",
     [(jnp.float64, [-140, -60, -8, 8, 60, 140]), (jnp.float32, [-15, -8, -4, 4, 8, 15])],
@@ -75,6 +77,7 @@ def test_wahba_solve_ignores_the_scale_of_the_data(dtype, exponents):
             assert np.max(angle_between(sol.value.as_matrix(), reference)) < tolerance, k
 
 
+@pytest.mark.slow
 def test_least_squares_ignores_the_scale_of_the_residuals():
     u, v, w = wahba_problems(40, 10, seed=12)
     residual = lambda r, d: jnp.sqrt(d[2])[:, None] * (d[0] - r.apply(d[1]))
@@ -114,6 +117,7 @@ def _cost(rotation, u, v, w):
     return float(np.sum(w * np.sum((u - v @ np.asarray(rotation, np.float64).T) ** 2, axis=-1)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "dtype, n_points, ratio",
     [
@@ -133,6 +137,7 @@ def test_ill_conditioned_fits_against_a_40_digit_oracle(dtype, n_points, ratio):
     assert np.all(error[ok] <= _floor(sol, dtype)[ok]), np.max(error[ok] / _floor(sol, dtype)[ok])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_nearly_parallel_pairs(dtype):
     """Two pairs 1e-2 rad apart leave the twist about them weakly determined."""
@@ -152,6 +157,7 @@ def test_nearly_parallel_pairs(dtype):
 _weights = st.lists(st.floats(-12, 12), min_size=8, max_size=8)
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**16), log_weights=_weights, log_scale=st.floats(-50, 50))
 def test_no_successful_wrong_answer_is_found(seed, log_weights, log_scale):
@@ -183,6 +189,7 @@ def _nan_outside(rotation, data):
     return jnp.where(rotation.wxyz[0] > 0.975, wahba_cost(rotation, data), jnp.nan)
 
 
+@pytest.mark.slow
 def test_a_collapsed_trust_radius_is_not_success():
     u, v, w = wahba_problems(20, 10, seed=3)
     far = angle_between(wahba_closed_form(u, v, w), np.eye(3)) > 0.6
@@ -194,6 +201,7 @@ def test_a_collapsed_trust_radius_is_not_success():
         mj.minimise(_nan_outside, mj.SO3.identity(), jax.tree.map(lambda x: x[0], data))
 
 
+@pytest.mark.slow
 def test_a_pure_step_at_a_saddle_is_not_success():
     """The paper's step converges to saddles; those solves must say so. Wahba's other
     critical points are the optimum turned by π about an axis of the polar factor."""
@@ -208,6 +216,7 @@ def test_a_pure_step_at_a_saddle_is_not_success():
     assert np.all(not_a_minimum[~at_minimum])
 
 
+@pytest.mark.slow
 def test_maximise_demands_negative_curvature():
     """Maximising from near the minimum with the pure step converges to the minimum: a
     critical point, but not a maximum."""
@@ -221,6 +230,7 @@ def test_maximise_demands_negative_curvature():
 # -- 4. Mixed precision ----------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_float32_point_with_float64_data():
     """The tolerance follows the coarser of the point's and f's precision."""
     data = wahba_problems(200, 10, seed=6)
@@ -232,6 +242,7 @@ def test_float32_point_with_float64_data():
     assert np.max(sol.stats["num_steps"]) <= 12
 
 
+@pytest.mark.slow
 def test_float64_literal_in_a_float32_problem():
     u, v, w = (jnp.asarray(x, jnp.float32) for x in wahba_problems(50, 10, seed=7))
     promoted = lambda r, d: wahba_cost(r, d) * jnp.float64(1.0)
@@ -259,6 +270,7 @@ def test_batched_point_with_a_batch_of_costs_points_to_batch_minimise():
         mj.minimise(lambda y, _: jnp.sum((y.as_matrix() - jnp.eye(3)) ** 2, axis=(-1, -2)), r)
 
 
+@pytest.mark.slow
 def test_batch_minimise_edge_sizes():
     u, v, w = (jnp.asarray(x) for x in wahba_problems(5, 10, seed=8))
     empty = mj.batch_minimise(wahba_cost, mj.SO3.identity((0,)), (u[:0], v[:0], w[:0]))

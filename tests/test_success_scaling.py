@@ -63,6 +63,7 @@ def solve_batch(u, v, w, dtype):
 # -- 1. u, v and w scaled apart --------------------------------------------------------
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(
     seed=st.integers(0, 2**16),
@@ -92,6 +93,7 @@ def test_u_v_w_scaled_apart_float64(seed, exponents):
         assert ok.all(), (exponents, np.flatnonzero(~ok), angles)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(
     seed=st.integers(0, 2**16),
@@ -114,6 +116,7 @@ def test_u_v_w_scaled_apart_float32(seed, exponents):
 # -- 2. weight ratios and near-infinite weights ---------------------------------------------
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=st.integers(0, 2**16), ratio=st.sampled_from([1e3, 1e6, 1e9, 1e10, 1e11]), pairs=st.integers(2, 6))
 def test_weight_ratios_float64(seed, ratio, pairs):
@@ -150,6 +153,7 @@ def _near_inf_problems(pairs):
     return a, b, [1e10, 2, 1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pairs", [2, 3])
 def test_align_vectors_near_inf(pairs):
     """scipy's test, ported: the weight 1e10 gives the rotation scipy gives for ∞ (to
@@ -179,6 +183,7 @@ def test_data_below_the_normal_range_is_refused(scale, namespace):
         wahba_data(namespace.asarray(u * scale), namespace.asarray(v * scale))
 
 
+@pytest.mark.slow
 def test_objective_below_the_normal_range_is_not_certified():
     """An objective scaled by 1e-305: its derivatives near the minimum are flushed to
     zero, so no point is certified, and `checks["resolved"]` says why."""
@@ -193,6 +198,7 @@ def test_objective_below_the_normal_range_is_not_certified():
     assert np.all(ok | ~np.asarray(sol.stats["checks"]["resolved"]))
 
 
+@pytest.mark.slow
 def test_a_constant_objective_is_a_minimum_everywhere():
     """The other side of the same check: a model that is exactly zero (all weights zero)
     is that of a constant, and every point is its minimum."""
@@ -202,6 +208,7 @@ def test_a_constant_objective_is_a_minimum_everywhere():
     assert sol.result == optx.RESULTS.successful
 
 
+@pytest.mark.slow
 def test_data_near_the_bottom_still_normal_is_solved():
     """u and v × 1e-145: a cost of 1e-290, whose gradient at the tolerance (1e-300) is
     still a normal float: solved and `successful`."""
@@ -212,6 +219,7 @@ def test_data_near_the_bottom_still_normal_is_solved():
     assert ok.all() and angles.max() <= 1e-7, angles
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 @pytest.mark.parametrize("scales", [(1e-160, 1e-160), (1e-200, 1.0), (1e150, 1e-150)])
 def test_cli_rescales_each_row(tmp_path, dtype, scales):
@@ -286,6 +294,7 @@ def _graph_cases():
     return cases
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("seed", "k", "edges"), _graph_cases())
 @pytest.mark.parametrize("start", ["truth", "optimum"])
 def test_pose_graph_gauge_is_no_failure(seed, k, edges, start):
@@ -323,6 +332,7 @@ def _umeyama(p, q):
     return rotation, qc - rotation @ pc
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("dtype", "offset"), [(jnp.float32, 1e3), (jnp.float64, 1e6)])
 def test_se3_registration_off_the_origin(dtype, offset):
     """500 points around (offset, offset, offset), noise 0.01: `successful` only at the

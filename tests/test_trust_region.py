@@ -71,6 +71,7 @@ def test_degenerate_models_give_zero_steps():
     np.testing.assert_allclose(step, [0.0, -0.5, 0.0], atol=1e-15)
 
 
+@pytest.mark.slow
 def test_derivatives_are_finite_in_every_case():
     """Differentiating through the solver (RecursiveCheckpointAdjoint) needs finite
     derivatives of the step in each of its three branches."""
