@@ -23,9 +23,10 @@ before raising `KeyboardInterrupt`, and the rename checks that record: an interr
 that some code swallows (XLA's garbage-collection callback drops exceptions raised in
 it) still stops the rename, so that an interrupt at any moment of `main` leaves the
 previous OUT.npz; the process then ends at once with 130 (`run_program`: XLA may
-still be running work dispatched before it). (An interrupt before `main` runs, during the `import jax` that the
-package's `__init__` does before this module is loaded, is Python's own: a traceback,
-or lost where a C extension's initialisation or that callback swallows it.)
+still be running work dispatched before it). (An interrupt before `main` runs, during
+the `import jax` that the package's `__init__` does before this module is loaded, is
+Python's own: a traceback, or lost where a C extension's initialisation or that
+callback swallows it.)
 
 **Status.** On a terminal, each phase that can take long before the progress bar
 (reading the input, reducing it, compiling the solver, writing the output) prints a
