@@ -32,11 +32,11 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def pytest_configure(config):
-    # The fast tier, `pytest -m "not slow"` (about 3 minutes on 2 cores, against 25 for the
-    # whole suite): a test is marked slow when it took 3 s or more, its compilation
-    # included, in a full run on 2 cores (`pytest --durations=0`). What is left still
-    # touches every module. Whole processes (the CLI's real SIGINTs, the notebooks, the
-    # distributed and sharded solves) are all slow.
+    # The fast tier, `pytest -m "not slow"`, for a developer: a test is marked slow when it
+    # took 3 s or more, its compilation included, in a full run on 2 cores
+    # (`pytest --durations=0`); the times of both tiers are in benchmarks/NOTES.md, "The
+    # test tiers". Whole processes (the CLI's real SIGINTs, the notebooks, the distributed
+    # and sharded solves) are all slow.
     config.addinivalue_line("markers", "slow: a test that takes 3 s or more (compilation included); see conftest.py")
 
 
