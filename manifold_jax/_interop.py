@@ -1,10 +1,8 @@
-"""Conversions to and from scipy's `Rotation` and jaxlie's `SO3` and `SE3`, and jaxlie
-objects as starting points of the solvers.
+"""jaxlie objects as starting points of the solvers.
 
-Neither library is a dependency. scipy and jaxlie are imported only inside the
-functions that build their objects (`as_scipy`, `as_jaxlie`); a jaxlie object is
-recognised by the module its class comes from (`jaxlie.…`), so that recognising one
-never imports jaxlie, and a user without it pays nothing.
+The conversions of single points are the points' own methods (`SO3.from_jaxlie`,
+`SE3.as_jaxlie`, `SO3.from_scipy`, ...; recognising a jaxlie object never imports
+jaxlie: `_foreign.py`). This module converts whole pytrees, both ways, around a solve.
 
 **The chart of a jaxlie starting point.** A solve started from a jaxlie `SO3` or `SE3`
 runs on this library's point of the same rotation or motion, with this library's
@@ -27,67 +25,35 @@ from typing import Any
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
-import numpy as np
 from jaxtyping import PyTree
 
-from . import _quaternion as quaternion
+from ._foreign import is_jaxlie, jaxlie_group
 from ._se3 import SE3
 from ._so3 import SO3
 
-_GROUPS = ("SO3", "SE3", "SO2", "SE2")
-
-
-def jaxlie_group(x: Any) -> str | None:
-    """`"SO3"`, `"SE3"`, `"SO2"` or `"SE2"` when `x` is an instance of that jaxlie group
-    (or of a subclass), otherwise `None`; by class module, without importing jaxlie."""
-    for cls in type(x).__mro__:
-        if cls.__name__ in _GROUPS and cls.__module__.partition(".")[0] == "jaxlie":
-            return cls.__name__
-    return None
-
-
-def is_jaxlie(x: Any) -> bool:
-    """Whether `x` is a jaxlie group element: a leaf when converting a pytree."""
-    return jaxlie_group(x) is not None
-
 
 def to_point(x: Any) -> SO3 | SE3:
-    """This library's point for a jaxlie `SO3` (`wxyz`) or `SE3` (`wxyz_xyz`).
-
-    The quaternion is renormalised (a change only at rounding level for jaxlie's unit
-    quaternions); a NaN stays a NaN rather than raising, so that a bad problem in a
-    batch only fails its own solve.
-    """
+    """This library's point for a jaxlie `SO3` or `SE3`, the quaternion renormalised (a
+    NaN stays a NaN rather than raising, so that a bad problem in a batch only fails its
+    own solve)."""
     group = jaxlie_group(x)
     if group == "SO3":
-        return SO3(quaternion.normalise(jnp.asarray(x.wxyz)))
+        return SO3.from_jaxlie(x)
     if group == "SE3":
-        wxyz_xyz = jnp.asarray(x.wxyz_xyz)
-        return SE3(SO3(quaternion.normalise(wxyz_xyz[..., :4])), wxyz_xyz[..., 4:])
+        return SE3.from_jaxlie(x)
     if group is not None:
         raise TypeError(f"manifold_jax has no {group}: only jaxlie SO3 and SE3 convert to points here.")
     raise TypeError(f"expected a jaxlie SO3 or SE3, got {type(x).__name__}.")
 
 
-def from_point(point: SO3 | SE3, cls: type | None = None) -> Any:
-    """The jaxlie object of a point: `cls` (a jaxlie `SO3` or `SE3` class, or a
-    subclass), or, when `cls` is None, jaxlie's own class, importing jaxlie.
-
-    The arrays are passed as they are (no renormalisation), so a round trip through
-    `to_point` changes a unit quaternion only by rounding.
-    """
-    if cls is None:
-        try:
-            import jaxlie
-        except ImportError as error:  # pragma: no cover - depends on the environment
-            raise ImportError("as_jaxlie needs jaxlie: pip install jaxlie") from error
-        cls = jaxlie.SO3 if isinstance(point, SO3) else jaxlie.SE3
+def from_point(point: SO3 | SE3, cls: type) -> Any:
+    """The jaxlie object of class `cls` (jaxlie's `SO3` or `SE3`, or a subclass) for a
+    point. The arrays are passed as they are (no renormalisation), so a round trip
+    through `to_point` changes a unit quaternion only by rounding."""
     if isinstance(point, SO3):
         return cls(wxyz=point.wxyz)
     if isinstance(point, SE3):
-        wxyz = point.rotation.wxyz
-        return cls(wxyz_xyz=jnp.concatenate([wxyz, point.translation.astype(wxyz.dtype)], axis=-1))
+        return cls(wxyz_xyz=point.as_jaxlie().wxyz_xyz)
     raise TypeError(f"only SO3 and SE3 points convert to jaxlie; got {type(point).__name__}.")
 
 
@@ -153,21 +119,3 @@ def accepts_jaxlie(solve: Callable) -> Callable:
         return eqx.tree_at(lambda s: s.value, sol, _restore(sol.value, *structure))
 
     return wrapper
-
-
-# -- scipy --------------------------------------------------------------------------
-
-
-def so3_from_scipy(rotation: Any, dtype=None) -> SO3:
-    """The `SO3` of a scipy `Rotation` (one, or a stack: the batch shape is scipy's)."""
-    # scipy stores scalar-last quaternions (xyzw); `as_quat()` without `scalar_first`
-    # works in every scipy release.
-    xyzw = jnp.asarray(np.asarray(rotation.as_quat()), dtype=dtype)
-    return SO3.from_quaternion(xyzw, scalar_first=False)
-
-
-def so3_as_scipy(rotation: SO3) -> Any:
-    """The scipy `Rotation` of an `SO3` (a stack for a batch). Runs on the host."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_quat(np.roll(np.asarray(rotation.wxyz), -1, axis=-1))

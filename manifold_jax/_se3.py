@@ -7,6 +7,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
+from . import _quaternion as quaternion
+from ._foreign import import_jaxlie, refuse_unless_jaxlie
 from ._manifold import AbstractManifold
 from ._misc import check_last_axes, floating, refuse_nonfinite
 from ._so3 import SO3
@@ -93,17 +95,15 @@ class SE3(AbstractManifold):
         """The motion of a `jaxlie.SE3` (its `wxyz_xyz`: the rotation's quaternion, then
         the translation T of x ↦ R x + T), the quaternion renormalised. Traceable.
         jaxlie's tangent vectors are not this chart's: see `_interop.py`."""
-        from ._interop import jaxlie_group, to_point
-
-        if jaxlie_group(motion) != "SE3":
-            raise TypeError(f"SE3.from_jaxlie needs a jaxlie.SE3; got {type(motion).__name__}.")
-        return cast(SE3, to_point(motion))
+        refuse_unless_jaxlie("SE3.from_jaxlie", "SE3", motion)
+        wxyz_xyz = jnp.asarray(motion.wxyz_xyz)
+        return cls(SO3(quaternion.normalise(wxyz_xyz[..., :4])), wxyz_xyz[..., 4:])
 
     def as_jaxlie(self):
         """This motion as a `jaxlie.SE3` (a batch for a batch); imports jaxlie."""
-        from ._interop import from_point
-
-        return from_point(self)
+        wxyz = self.rotation.wxyz
+        wxyz_xyz = jnp.concatenate([wxyz, self.translation.astype(wxyz.dtype)], axis=-1)
+        return import_jaxlie().SE3(wxyz_xyz=wxyz_xyz)
 
     # -- the group ------------------------------------------------------------------
 

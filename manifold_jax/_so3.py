@@ -11,6 +11,7 @@ from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from . import _quaternion as quaternion
+from ._foreign import import_jaxlie, refuse_unless_jaxlie
 from ._manifold import AbstractManifold
 from ._misc import check_last_axes, floating, refuse_nonfinite, safe_norm, scaled
 
@@ -163,32 +164,28 @@ class SO3(AbstractManifold):
         batch shape is scipy's). scipy's quaternions are scalar-last (xyzw) and are
         reordered. Runs on the host (not under jit); `dtype` defaults to JAX's float.
         """
-        from ._interop import so3_from_scipy
-
-        return so3_from_scipy(rotation, dtype)
+        # scipy stores scalar-last quaternions (xyzw); `as_quat()` without
+        # `scalar_first` works in every scipy release.
+        xyzw = jnp.asarray(np.asarray(rotation.as_quat()), dtype=dtype)
+        return cls.from_quaternion(xyzw, scalar_first=False)
 
     def as_scipy(self):
         """This rotation as a `scipy.spatial.transform.Rotation` (a stack for a batch).
         Runs on the host (not under jit); imports scipy."""
-        from ._interop import so3_as_scipy
+        from scipy.spatial.transform import Rotation
 
-        return so3_as_scipy(self)
+        return Rotation.from_quat(np.roll(np.asarray(self.wxyz), -1, axis=-1))
 
     @classmethod
     def from_jaxlie(cls, rotation) -> "SO3":
         """The rotation of a `jaxlie.SO3` (its `wxyz`, same convention), renormalised.
         Traceable; the solvers also accept jaxlie objects directly (`_interop.py`)."""
-        from ._interop import jaxlie_group, to_point
-
-        if jaxlie_group(rotation) != "SO3":
-            raise TypeError(f"SO3.from_jaxlie needs a jaxlie.SO3; got {type(rotation).__name__}.")
-        return cast(SO3, to_point(rotation))
+        refuse_unless_jaxlie("SO3.from_jaxlie", "SO3", rotation)
+        return cls(quaternion.normalise(jnp.asarray(rotation.wxyz)))
 
     def as_jaxlie(self):
         """This rotation as a `jaxlie.SO3` (a batch for a batch); imports jaxlie."""
-        from ._interop import from_point
-
-        return from_point(self)
+        return import_jaxlie().SO3(wxyz=self.wxyz)
 
     def mean(self, weights: Float[ArrayLike, "*batch"] | None = None) -> "SO3":
         """The chordal L2 mean of a batch of rotations, as scipy's `Rotation.mean`: the
