@@ -19,7 +19,7 @@ import time
 import objectives
 from _common import jax, np
 
-import manifold_jax._solver as solver_module
+import manifold_jax._solver._chart_solver as solver_module
 
 FAMILIES = (
     objectives.point_to_point_family,

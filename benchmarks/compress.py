@@ -75,7 +75,7 @@ def se3_rows(options) -> list[dict]:
     """SE(3) point-to-point Σ|R p + t − q|² (330 coefficients, against SO(3)'s 70), from
     the identity, `compress=True` against `compress=False` at 20, 200 and 2000 points,
     with the automatic rule's choice: where compression starts paying on SE(3)."""
-    from manifold_jax import _compress
+    from manifold_jax._solver import _compress
 
     num = 32 if options.quick else 128
     rng = np.random.default_rng(options.seed)

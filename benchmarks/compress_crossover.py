@@ -14,7 +14,7 @@ import sys
 
 from _common import best_times, jax, jnp, mj, np, random_rotations, wahba_direct, wahba_problems
 
-from manifold_jax import _compress
+from manifold_jax._solver import _compress
 
 NUM = 256
 

@@ -181,7 +181,7 @@ def _problem(path: Path) -> dict:
 # -- manifold_jax -----------------------------------------------------------------------------
 
 # mj.Newton(hessian="auto"), the default, works with Hessian-vector products (truncated
-# CG, manifold_jax/_steihaug.py) above a tangent dimension and forms the dense Hessian
+# CG, manifold_jax/_solver/_steihaug.py) above a tangent dimension and forms the dense Hessian
 # below it. MJ_SOLVER forces a path (e.g. mj.Newton(hessian="operator")).
 MJ_SOLVER = None
 

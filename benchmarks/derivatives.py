@@ -29,7 +29,7 @@ import jax.experimental.jet as jet
 from _common import best_times, block, jax, jnp, mj, np, optx, parse_args, print_table, setup, write_json
 from objectives import FAMILIES
 
-from manifold_jax._chart import chart_origin, pullback, residual_jacobian_aux, value_grad_hessian_aux
+from manifold_jax._solver._chart import chart_origin, pullback, residual_jacobian_aux, value_grad_hessian_aux
 
 SUCCESSFUL = optx.RESULTS.successful
 

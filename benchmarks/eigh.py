@@ -4,7 +4,7 @@
 
 The trust-region step needs one per solver step. Compared: LAPACK `syevd`
 (`jnp.linalg.eigh`, one call per matrix on CPU), the library's closed form
-(`manifold_jax._eigh.symmetric_eigh`: Eberly 2014, written entry by entry), and cyclic
+(`manifold_jax._solver._eigh.symmetric_eigh`: Eberly 2014, written entry by entry), and cyclic
 Jacobi with a fixed number of sweeps (`jacobi_eigh` below, also entry by entry).
 Accuracy on random matrices plus hard ones: multiples of I, double and near-double
 eigenvalues (gaps 1e-16…1e-4), zero, rank-1, and scales 1e±30; errors in units of the
@@ -30,7 +30,7 @@ from _common import (
 )
 from jaxtyping import Array, Float
 
-from manifold_jax._eigh import symmetric_eigh as library_eigh
+from manifold_jax._solver._eigh import symmetric_eigh as library_eigh
 
 
 def _sweeps_for(dtype) -> int:
@@ -128,7 +128,7 @@ def main():
     hard = hard_matrices(rng, 200 if options.quick else 2000)
     methods = {
         "LAPACK syevd (jnp.linalg.eigh)": jnp.linalg.eigh,
-        "manifold_jax._eigh (closed form)": library_eigh,
+        "manifold_jax._solver._eigh (closed form)": library_eigh,
         "cyclic Jacobi": jacobi_eigh,
     }
     rows = []

@@ -20,7 +20,7 @@ import jax
 from _common import jnp, mj, np, optx, parse_args, rotation_angle
 from _robust_losses import _problems, _residual
 
-from manifold_jax._chart import residual_jacobian_aux
+from manifold_jax._solver._chart import residual_jacobian_aux
 
 L = mj.losses
 

@@ -17,8 +17,8 @@ import time
 
 from _common import jax, jnp, np
 
-from manifold_jax._eigh import symmetric_eigh
-from manifold_jax._trust_region import model_spectrum, trust_region_step
+from manifold_jax._solver._eigh import symmetric_eigh
+from manifold_jax._solver._trust_region import model_spectrum, trust_region_step
 
 
 def main():

@@ -18,7 +18,7 @@ mj.manifold.local(y, z)          # the same tangent vector back
 ```
 """
 
-from ._manifold import (
+from ._manifolds._manifold import (
     AbstractManifold as AbstractManifold,
     is_point as is_point,
     local as local,
@@ -26,7 +26,7 @@ from ._manifold import (
     step_limit as step_limit,
     tangent_dim as tangent_dim,
 )
-from ._tangent import (
+from ._manifolds._tangent import (
     apply_updates as apply_updates,
     tangent_grad as tangent_grad,
     zero_tangent as zero_tangent,

@@ -200,7 +200,7 @@ print(f"cost at the initial guess: {numpy_cost(matrices(start)):9.2f}")
 # ## Solve, and watch the cost
 #
 # `mj.Newton` works with a dense chart Hessian H for small tangent spaces and, from
-# `manifold_jax._newton.OPERATOR_THRESHOLD` = 60 dimensions on, with products $Hv$ only
+# `manifold_jax._solver._newton.OPERATOR_THRESHOLD` = 60 dimensions on, with products $Hv$ only
 # (truncated conjugate gradients, never forming H): the path for graphs of thousands of
 # poses. Here $6K = 300$; the dense H is cheap at that size, its solver compiles faster, and it
 # gives the whole spectrum at the solution, so the notebook asks for it with

@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import manifold_jax as mj
-from manifold_jax._manifold import is_point, leaf_tangent_shape, point_leaves, retract_second_order
+from manifold_jax._manifolds._manifold import is_point, leaf_tangent_shape, point_leaves, retract_second_order
 
 # -- numpy oracles of geometry, from the raw fields only ------------------------------
 

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import manifold_jax as mj
-from manifold_jax import _quaternion as quaternion
+from manifold_jax._manifolds import _quaternion as quaternion
 
 
 def _objective_jax(rotation: mj.SO3, data):

@@ -15,10 +15,10 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import manifold_jax as mj
-import manifold_jax._solver as solver_module
-from manifold_jax._cholesky import cholesky, inverse_diagonal
-from manifold_jax._misc import cheap_unless
-from manifold_jax._trust_region import _FACTOR_MARGIN, FLAT_CURVATURE, model_factor
+import manifold_jax._solver._chart_solver as solver_module
+from manifold_jax._solver._batching import cheap_unless
+from manifold_jax._solver._cholesky import cholesky, inverse_diagonal
+from manifold_jax._solver._trust_region import _FACTOR_MARGIN, FLAT_CURVATURE, model_factor
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True)
 

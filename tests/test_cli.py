@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 from wahba import angle_between, cross_covariance, signed_singular_values, wahba_closed_form
 
 import manifold_jax as mj
-import manifold_jax.__main__ as cli
+import manifold_jax._cli._main as cli
 from manifold_jax.objectives import wahba_cost, wahba_data, wahba_uniqueness
 
 
@@ -327,7 +327,7 @@ def test_interrupt_during_the_write(tmp_path):
     script = textwrap.dedent(
         f"""
         import sys
-        import manifold_jax.__main__ as cli
+        import manifold_jax._cli._main as cli
 
         def interrupted(file, arrays):
             file.write(b"PK half an archive")

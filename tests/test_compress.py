@@ -15,7 +15,7 @@ from hypothesis import given, settings, strategies as st
 from wahba import angle_between, wahba_closed_form, wahba_problems
 
 import manifold_jax as mj
-from manifold_jax import _compress
+from manifold_jax._solver import _compress
 
 
 def direct(r, data):

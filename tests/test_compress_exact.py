@@ -22,7 +22,7 @@ from hypothesis import given, settings, strategies as st
 from jax.extend.core import Primitive
 
 import manifold_jax as mj
-from manifold_jax import _compress
+from manifold_jax._solver import _compress
 
 N = 6  # points in the data of the composed objectives
 

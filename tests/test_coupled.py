@@ -1,5 +1,5 @@
 """Rotation averaging and pose-graph objectives, and their initialisations
-(manifold_jax/_coupled.py), against NumPy/SciPy oracles: matrix logarithms and
+(manifold_jax/_problems/_coupled.py), against NumPy/SciPy oracles: matrix logarithms and
 exponentials of the 4×4 homogeneous matrices (scipy.linalg), scipy's Rotation,
 finite differences, and noise-free graphs whose answer is known."""
 
@@ -19,10 +19,9 @@ from wahba import angle_between
 
 import manifold_jax as mj
 from manifold_jax import losses
-from manifold_jax._coupled import (
+from manifold_jax._problems._coupled import (
     PoseGraph,
     RotationGraph,
-    _se3_log,
     block_colouring,
     chordal_initialisation,
     pose_graph_cost,
@@ -122,6 +121,12 @@ def matrices_of(poses):
 # -- the SE(3) logarithm ------------------------------------------------------------------
 
 
+@jax.jit
+def _se3_log(wxyz, t):
+    """`SE3.log` of the pose ⟨R(wxyz), t⟩."""
+    return mj.SE3(mj.SO3(wxyz), t).log()
+
+
 @SETTINGS
 @given(
     axis=st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 0.1),
@@ -133,7 +138,7 @@ def test_se3_log_inverts_the_matrix_exponential(axis, angle, rho):
     xi = np.concatenate([omega, rho])
     matrix = scipy.linalg.expm(twist(xi))
     wxyz = Rotation.from_matrix(matrix[:3, :3]).as_quat(scalar_first=True)
-    got = np.asarray(jax.jit(_se3_log)(jnp.asarray(wxyz), jnp.asarray(matrix[:3, 3])))
+    got = np.asarray(_se3_log(jnp.asarray(wxyz), jnp.asarray(matrix[:3, 3])))
     np.testing.assert_allclose(got, xi, rtol=0, atol=1e-12 * (1 + np.abs(xi).max()))
     if angle >= 0.1:  # logm is accurate away from the identity's degenerate spectrum
         np.testing.assert_allclose(got, log_oracle(matrix), rtol=0, atol=1e-9)
@@ -144,7 +149,7 @@ ANGLES = [0.0, 1e-9, 1e-4, 2e-4, 0.09, 0.11, 0.3, 2.0, np.pi - 1e-3]  # the seri
 
 def moved_log(wxyz, t, tangent):
     """The logarithm of the pose moved by `tangent` in the library's SE3 chart."""
-    return _se3_log(mj.SO3(wxyz).retract(tangent[:3]).wxyz, t + tangent[3:])
+    return mj.SE3(mj.SO3(wxyz), t).retract(tangent).log()
 
 
 def squared_log(wxyz, t, tangent):
@@ -337,7 +342,7 @@ def test_block_colouring_is_a_proper_colouring(k, extra, seed):
 def test_block_colouring_gives_the_exact_blocks_and_the_same_solve():
     """With the colouring the operator path's diagonal blocks are those of the dense
     chart Hessian; the solve ends at the same minimum, successful."""
-    from manifold_jax._steihaug import block_diagonal, block_index, chart_hvp, probe_weights
+    from manifold_jax._solver._steihaug import block_diagonal, block_index, chart_hvp, probe_weights
 
     truth, graph, poses, _, _ = pose_problem(3, k=12, extra=14, noise=0.05)
     colouring = block_colouring(graph)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 
-from manifold_jax._eigh import JACOBI_MAX_SIZE, symmetric_eigh
-from manifold_jax._least_squares import _solve_symmetric
+from manifold_jax._solver._eigh import JACOBI_MAX_SIZE, symmetric_eigh
+from manifold_jax._solver._least_squares import _solve_symmetric
 
 
 def _cases():

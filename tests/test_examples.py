@@ -78,7 +78,7 @@ def test_markdown_examples():
 
 @pytest.mark.slow
 def test_docstring_examples():
-    _run(sorted((ROOT / "manifold_jax").glob("*.py")), collect=[ROOT / "manifold_jax"])
+    _run(sorted((ROOT / "manifold_jax").rglob("*.py")), collect=[ROOT / "manifold_jax"])
 
 
 def test_known_failing_are_still_there():

@@ -1,4 +1,4 @@
-"""The shared atomic writer (manifold_jax/_files.py) through both its users, the
+"""The shared atomic writer (manifold_jax/_io/_files.py) through both its users, the
 command line's OUT.npz and `g2o.write`: an output that exists and is not a regular
 file is refused and left as it was (a rename would replace a device node or a FIFO by
 a regular file); a symbolic link is followed; an interrupt that some code swallows
@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 import manifold_jax as mj
-import manifold_jax.__main__ as cli
+import manifold_jax._cli._main as cli
 from manifold_jax import g2o
-from manifold_jax._coupled import PoseGraph
+from manifold_jax._problems._coupled import PoseGraph
 
 # Chunks of 5 rows, as in tests/test_cli.py: the in-process solves share one compilation.
 _CHUNK = ("--chunk-size", "5")
@@ -156,7 +156,7 @@ def test_a_real_interrupt_at_any_moment_of_main_leaves_the_previous_output(tmp_p
     # exists): while reading, compiling, solving. Each must end with status 130, the
     # one line, the previous OUT.npz and no temporary file. (Before main, during the
     # package's own `import jax`, the interrupt is outside the CLI's reach: see
-    # manifold_jax/__main__.py.)
+    # manifold_jax/_cli/_main.py.)
     source = _inputs(tmp_path, rows=2000)
     previous = b"the previous OUT.npz"
     environment = dict(os.environ, JAX_PLATFORMS="cpu", MANIFOLD_JAX_COMPILE_CACHE="off")

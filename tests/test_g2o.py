@@ -1,4 +1,4 @@
-"""The g2o reader and writer (manifold_jax/g2o.py): the format's field order and
+"""The g2o reader and writer (manifold_jax/_io/_g2o.py): the format's field order and
 GTSAM's block permutation of the information, exact round trips, and a clear error
 for every kind of malformed file."""
 
@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 import manifold_jax as mj
 from manifold_jax import g2o
-from manifold_jax._coupled import PoseGraph
+from manifold_jax._problems._coupled import PoseGraph
 
 SETTINGS = settings(max_examples=15, deadline=None, derandomize=True)
 

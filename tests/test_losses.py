@@ -18,9 +18,9 @@ from scipy.spatial.transform import Rotation
 from wahba import angle_between
 
 import manifold_jax as mj
-from manifold_jax._chart import residual_jacobian_aux
-from manifold_jax._least_squares import _gauss_newton_model
-from manifold_jax._robust import TruncatedQuadraticSurrogate
+from manifold_jax._solver._chart import residual_jacobian_aux
+from manifold_jax._solver._least_squares import _gauss_newton_model
+from manifold_jax._solver._robust import TruncatedQuadraticSurrogate
 
 L = mj.losses
 ONE_DEGREE = np.pi / 180

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import manifold_jax as mj
-import manifold_jax._covariance as covariance_module
+import manifold_jax._problems._marginals as covariance_module
 from manifold_jax.objectives import PoseGraph, RotationGraph, pose_graph_cost, rotation_averaging_cost
 
 

@@ -1,4 +1,4 @@
-"""The exact sparse Newton step for sums over edges (manifold_jax/_sparse.py): its
+"""The exact sparse Newton step for sums over edges (manifold_jax/_problems/_sparse.py): its
 gradient and block-sparse Hessian against the dense chart Hessian of
 `mj.value_grad_hessian` on small random graphs, and its solve against `mj.minimise`
 (dense and operator paths) and GTSAM's Levenberg–Marquardt."""
@@ -14,8 +14,8 @@ import scipy.sparse
 from hypothesis import given, settings
 
 import manifold_jax as mj
-from manifold_jax._coupled import PoseGraph, RotationGraph, pose_graph_cost, rotation_averaging_cost
-from manifold_jax._sparse import (
+from manifold_jax._problems._coupled import PoseGraph, RotationGraph, pose_graph_cost, rotation_averaging_cost
+from manifold_jax._problems._sparse import (
     EdgeSum,
     chart_model,
     pose_graph_edges,
@@ -358,8 +358,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
 import manifold_jax as mj
-from manifold_jax._coupled import PoseGraph
-from manifold_jax._sparse import pose_graph_edges, sparse_minimise
+from manifold_jax._problems._coupled import PoseGraph
+from manifold_jax._problems._sparse import pose_graph_edges, sparse_minimise
 
 def peak_rss_mib():
     # This process's own peak (VmHWM): getrusage's ru_maxrss keeps the parent's

@@ -15,8 +15,8 @@ from scipy.spatial.transform import Rotation
 from wahba import angle_between
 
 import manifold_jax as mj
-from manifold_jax._newton import OPERATOR_THRESHOLD
-from manifold_jax._steihaug import (
+from manifold_jax._solver._newton import OPERATOR_THRESHOLD
+from manifold_jax._solver._steihaug import (
     BlockPreconditioner,
     block_diagonal,
     block_index,
@@ -25,7 +25,7 @@ from manifold_jax._steihaug import (
     random_sign_weights,
     steihaug,
 )
-from manifold_jax._trust_region import model_spectrum, trust_region_step
+from manifold_jax._solver._trust_region import model_spectrum, trust_region_step
 
 
 def _spd(rng, n, cond=1e3):

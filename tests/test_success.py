@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from wahba import angle_between, wahba_closed_form, wahba_cost, wahba_high_precision, wahba_problems
 
 import manifold_jax as mj
-from manifold_jax._trust_region import model_spectrum, trust_region_step
+from manifold_jax._solver._trust_region import model_spectrum, trust_region_step
 
 
 def _solve(data, dtype, y0_dtype=None, solver=None):

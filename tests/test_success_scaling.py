@@ -18,7 +18,7 @@ from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
 import manifold_jax as mj
-from manifold_jax import __main__ as cli
+import manifold_jax._cli._main as cli
 from manifold_jax.objectives import PoseGraph, pose_graph_cost, pose_graph_residuals, wahba_cost, wahba_data
 
 SETTINGS = settings(max_examples=12, deadline=None, derandomize=True)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from manifold_jax._trust_region import model_decrease, model_spectrum, trust_region_step
+from manifold_jax._solver._trust_region import model_decrease, model_spectrum, trust_region_step
 
 
 def _step(g, H, radius):
