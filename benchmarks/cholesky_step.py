@@ -19,7 +19,7 @@ import time
 import objectives
 from _common import jax, np
 
-import manifold_jax._solver._chart_solver as solver_module
+import manifold_jax._solver._dense_step as dense_step
 
 FAMILIES = (
     objectives.point_to_point_family,
@@ -27,11 +27,11 @@ FAMILIES = (
     objectives.pnp_family,
     objectives.similarity_family,
 )
-ROUTES = {"factor where it can": solver_module._FACTOR_SIZES, "spectrum only": range(0)}
+ROUTES = {"factor where it can": dense_step._FACTOR_SIZES, "spectrum only": range(0)}
 
 
 def run(method, sizes) -> tuple[float, float, object]:
-    solver_module._FACTOR_SIZES = sizes
+    dense_step._FACTOR_SIZES = sizes
     jax.clear_caches()
     start = time.perf_counter()
     out = jax.block_until_ready(method.call(*method.inputs))
@@ -70,7 +70,7 @@ def main():
         print(
             f"|  |  | largest difference | {max(float(np.max(np.abs(np.asarray(x) - np.asarray(z)))) for x, z in zip(a, b)):.1e} |  |  |  |"
         )
-    solver_module._FACTOR_SIZES = ROUTES["factor where it can"]
+    dense_step._FACTOR_SIZES = ROUTES["factor where it can"]
 
 
 if __name__ == "__main__":

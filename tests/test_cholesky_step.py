@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import manifold_jax as mj
-import manifold_jax._solver._chart_solver as solver_module
+import manifold_jax._solver._dense_step as dense_step
 from manifold_jax._solver._batching import cheap_unless
 from manifold_jax._solver._cholesky import cholesky, inverse_diagonal
 from manifold_jax._solver._trust_region import _FACTOR_MARGIN, FLAT_CURVATURE, model_factor
@@ -180,7 +180,7 @@ def test_solves_are_those_of_the_spectrum(monkeypatch, solve):
         return jax.vmap(lambda y, a: mj.least_squares(residual, y, a, throw=False))(start, args)
 
     with_factor = run()
-    monkeypatch.setattr(solver_module, "_FACTOR_SIZES", range(0))
+    monkeypatch.setattr(dense_step, "_FACTOR_SIZES", range(0))
     spectrum_only = run()
     successful = [np.asarray(sol.result == optx.RESULTS.successful) for sol in (with_factor, spectrum_only)]
     np.testing.assert_array_equal(successful[0], successful[1])

@@ -28,8 +28,8 @@ from .._manifolds._se3 import SE3
 from .._manifolds._so3 import SO3
 from .._numerics import safe_divide, safe_norm, scaled_norm, tree_where, usable_scale
 from .._solver._chart import value_grad_hessian
-from .._solver._chart_solver import NOT_A_MINIMUM, default_tolerance, working_dtype
 from .._solver._eigh import symmetric_eigh
+from .._solver._evidence import NOT_A_MINIMUM, default_tolerance, working_dtype
 from ._coupled import PoseGraph, RotationGraph
 
 # The damping λ of `sparse_minimise`: the first nonzero value, the factor by which a
@@ -53,7 +53,7 @@ _FLOOR_SHRINK = 0.5
 # freedom) and a slope along it is rounding.
 _SCHUR_NOISE = 100.0
 # A predicted decrease below this many eps times |f| is not registered by the
-# difference of f (as `_solver._RESOLVABLE`).
+# difference of f (as `_chart_solver._RESOLVABLE`).
 _RESOLVABLE = 100
 
 # -- the objective ------------------------------------------------------------------------

@@ -14,6 +14,10 @@ at the point proposed by the previous step, then
    trusted domain (`step_limit`), and the point retract(y, p): q ⊗ q(p) for
    rotations (eqs. 16–17).
 
+Steps 2–3 are one call, to the dense plan (`_dense_step.py`) or, for large tangent
+spaces, the operator plan (`_operator_step.py`); what their checks mean is
+`_evidence.py`. This module is the loop: the state, acceptance, and the stop.
+
 One objective model per step, whatever happens, because under `vmap` a batched
 `while_loop` runs until its slowest problem is done: the batch pays for the most
 steps any problem takes, and for every evaluation in each (`docs/design.md`).
@@ -22,7 +26,7 @@ steps any problem takes, and for every evaluation in each (`docs/design.md`).
 evidence from the model at the returned point: the Newton step −H⁺g is within
 tolerance (the distance to the model's minimum, independent of the scale of f), g
 has no component along a direction of zero curvature, and no curvature is negative
-beyond rounding (all read off the Jacobi-scaled model, `_dense_plan`), and the
+beyond rounding (all read off the Jacobi-scaled model, `_dense_step.py`), and the
 model's curvature times the tolerance is a normal float. `sol.stats["checks"]` holds each check at the
 returned point (`Checks`), and `sol.stats["null_space_dim"]` the number of flat
 directions without slope (a gauge freedom). A solve that stops without that
@@ -42,34 +46,14 @@ import optimistix as optx
 from equinox import AbstractVar
 from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
 
-from .._manifolds._manifold import retract, step_limit, tangent_dim, tangent_dtype
+from .._manifolds._manifold import retract, tangent_dim
 from .._numerics import safe_divide, safe_norm, scaled_norm, tree_where, usable_scale
-from ._batching import cheap_unless
-from ._eigh import JACOBI_MAX_SIZE, symmetric_eigh
-from ._steihaug import (
-    BlockPreconditioner,
-    block_diagonal,
-    block_index,
-    chart_hvp,
-    lanczos_extremes,
-    probe_weights,
-    steihaug,
-)
-from ._trust_region import (
-    FLAT_CURVATURE,
-    FLAT_GRADIENT,
-    CholeskyModel,
-    Spectrum,
-    jacobi_scaling,
-    model_decrease,
-    model_factor,
-    model_spectrum,
-)
-
-# optimistix's results cannot be extended (its loop combines them with its own
-# `RESULTS.where`), so a stop without evidence of a minimum reuses this one, and the
-# entry points raise it with a message of their own.
-NOT_A_MINIMUM = optx.RESULTS.nonlinear_divergence
+from ._dense_step import dense_plan
+from ._eigh import symmetric_eigh
+from ._evidence import NOT_A_MINIMUM, Checks, Plan, default_tolerance, working_dtype
+from ._operator_step import operator_plan
+from ._steihaug import chart_hvp, lanczos_extremes
+from ._trust_region import CholeskyModel, Spectrum
 
 # The ratio credited to an uncut Newton step that shrank the gradient and lowered f by
 # the trapezoid rule (`_decrease_ratio`): above the default `accept_cutoff` (1e-4), and
@@ -79,82 +63,9 @@ _NEWTON_WORKED_RATIO = 0.5
 # A predicted decrease below this many eps times |f| is not registered by the
 # difference of f (`_decrease_ratio`).
 _RESOLVABLE = 100
-# A Newton step at the rounding floor that is longer than this fraction of the previous
-# one has stopped converging (a converging one shrinks quadratically; `_at_rounding_floor`).
-_FLOOR_SHRINK = 0.5
 # A radius below this many eps times 1 + |y| is at the rounding level of the point:
 # nothing is left to try, and the loop stops without evidence of a minimum.
 _STALL_RADIUS = 10
-# The tangent dimensions whose dense model is read off a Cholesky factor where it can
-# be (`_dense_plan`): those the cyclic-Jacobi eigendecomposition would diagonalise. A
-# 3×3 H has a closed form as cheap as the factor.
-_FACTOR_SIZES = range(4, JACOBI_MAX_SIZE + 1)
-
-
-def default_tolerance(dtype) -> float:
-    """The default rtol and atol: 1e-10 in float64, 1e-5 in float32 (radians for a
-    rotation). Both sit a few orders of magnitude above the rounding floor of a
-    Newton step, so a well-posed problem always reaches them."""
-    return 1e-10 if jnp.finfo(dtype).bits >= 64 else 1e-5
-
-
-def working_dtype(y: PyTree, f_dtype) -> jnp.dtype:
-    """The less precise of the point's dtype and f's: a float32 point moves in float32
-    steps however precise f is, so tolerances follow whichever is coarser."""
-    point = jnp.dtype(tangent_dtype(y))
-    return point if jnp.finfo(point).eps >= jnp.finfo(f_dtype).eps else jnp.dtype(f_dtype)
-
-
-def _resolved(curvatures: Array, tolerance: Scalar) -> Bool[Array, ""]:
-    """Whether a gradient the size of the largest curvature times the tolerance is a
-    normal float: then a gradient flushed to zero (XLA flushes subnormals on CPU)
-    still means a Newton step within tolerance. A model whose curvature is non-zero
-    but below that is no evidence of a minimum (an objective scaled by 1e-300: near
-    its minimum every derivative is flushed to 0). A model that is exactly zero is
-    that of a constant, whose every point is a minimum."""
-    finfo = jnp.finfo(curvatures.dtype)
-    largest = jnp.max(jnp.abs(curvatures), initial=0.0)
-    return (largest == 0) | (largest * tolerance >= finfo.tiny)
-
-
-class Checks(eqx.Module):
-    """The evidence of a minimum at the last accepted point, check by check (in
-    `sol.stats["checks"]`; `successful` needs all but `at_rounding_floor`):
-
-    - `step_small`: the Newton step is within tolerance, or at the rounding floor;
-    - `at_rounding_floor`: it is, by the rounding-floor rule (`_at_rounding_floor`);
-    - `no_slope`: g has no component along a direction of zero curvature;
-    - `convex`: no curvature is negative beyond rounding;
-    - `resolved`: the model's curvature times the tolerance is a normal float, or
-      the model is exactly zero (`_resolved`);
-    - `null_space_dim`: the number of flat directions (curvature at the rounding level
-      of the largest) without slope, which are no evidence against a minimum: a gauge
-      freedom, up to 6 for a pose graph without an anchor and 3 for rotation
-      averaging (the chart's own curvature along a symmetry can lift some of its
-      directions above rounding, and those are solved for); −1 on the operator
-      path, which does not count them.
-    """
-
-    step_small: Bool[Array, ""]
-    at_rounding_floor: Bool[Array, ""]
-    no_slope: Bool[Array, ""]
-    convex: Bool[Array, ""]
-    resolved: Bool[Array, ""]
-    null_space_dim: Int[Array, ""]
-
-    @classmethod
-    def none(cls) -> "Checks":
-        false = jnp.array(False)
-        return cls(false, false, false, false, false, jnp.array(0))
-
-    def as_dict(self) -> dict:
-        return {
-            "step_small": self.step_small,
-            "at_rounding_floor": self.at_rounding_floor,
-            "no_slope": self.no_slope,
-            "convex": self.convex,
-            "resolved": self.resolved,
-        }
 
 
 class ChartSolverState(eqx.Module):
@@ -187,20 +98,6 @@ class ChartSolverState(eqx.Module):
     result: optx.RESULTS
     num_accepted_steps: Int[Array, ""]
     checks: Checks
-    step_length: Scalar
-
-
-class _Plan(eqx.Module):
-    """What steps 2–3 of `AbstractChartSolver.step` decide at the accepted point."""
-
-    converged: Bool[Array, ""]
-    newton_norm: Scalar
-    proposed: Float[Array, " n"]
-    is_newton: Bool[Array, ""]
-    predicted_decrease: Scalar
-    finite: Bool[Array, ""]
-    checks: Checks
-    # |p̃|, the step's length in the coordinates the radius bounds it in.
     step_length: Scalar
 
 
@@ -318,171 +215,6 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         ratio = jnp.where(newton_worked, jnp.maximum(ratio, _NEWTON_WORKED_RATIO), ratio)
         return jnp.where(finite, ratio, -jnp.inf)
 
-    def _at_rounding_floor(
-        self, n, y_norm, condition, newton_norm, previous_newton_norm, dtype, tolerance
-    ) -> Bool[Array, ""]:
-        """Whether the Newton step has stopped shrinking at the rounding level of an
-        ill-conditioned problem, below the tolerance's reach.
-
-        The gradient along a weakly curved direction is known only to about eps times
-        the largest curvature, so the Newton step there only to about eps·cond(H)
-        (radians for a rotation, units of y otherwise). Newton converges quadratically
-        down to that floor and then wanders on it, so a step below it that is no shorter
-        than half the previous one is as close as the precision allows. The floor is
-        capped at √tolerance: coarser than that, the answer is not called converged,
-        whatever the reason (in float32, two pairs 1e-2 rad apart would otherwise stop
-        with the twist between them 0.03 rad off). Measured against a 40-digit oracle,
-        the answers that stop here are closer than a float64 SVD of the same data
-        (`python benchmarks/conditioning.py`).
-        """
-        # The gradient's rounding level is the one `model_spectrum` calls a slope along a
-        # flat direction noise: FLAT_GRADIENT·n·eps times the largest curvature. `n` is
-        # the tangent dimension, `y_norm` the point's norm.
-        floor = FLAT_GRADIENT * n * jnp.finfo(dtype).eps * condition * (1 + y_norm)
-        floor = jnp.minimum(floor, jnp.sqrt(tolerance))
-        return (newton_norm <= floor) & (newton_norm >= _FLOOR_SHRINK * previous_newton_norm)
-
-    def _dense_plan(self, fn, y, args, options, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
-        """Steps 2–3 from the dense model: read the Newton step, the evidence of a minimum
-        and the trust-region step off the model once, all in Jacobi-scaled coordinates,
-        so that a chart whose coordinates are curved on very different scales (a pose's
-        rotation about a far-off origin) is judged by the problem's own conditioning.
-
-        The model is read off its eigendecomposition (`Spectrum`), or, past the 3×3
-        closed form, off a Cholesky factor (`CholeskyModel`) wherever that gives the
-        same answers: H positive definite with no flat direction, the rounding-floor
-        test decided by the factor's bounds on cond(H), and the step known. Under `vmap`
-        the eigendecomposition is then computed only in a step where some problem of
-        the batch needs it (`cheap_unless`)."""
-        del fn, args, options
-        # In Jacobi-scaled coordinates p = d ⊙ p̃ (`jacobi_scaling`): the model, its
-        # evidence and the step; `propose` works in them too, and its step is mapped back.
-        d = jacobi_scaling(hessian)
-        scaled_grad, scaled_hessian = d * grad, d[:, None] * hessian * d[None, :]
-        n = grad.shape[0]
-        dynamic, static = eqx.partition(self, eqx.is_array)
-
-        def read(model, operands):
-            dynamic, scaled_grad, scaled_hessian, radius, d, y_norm, previous, tolerance = operands
-            solver = eqx.combine(dynamic, static)
-            newton_norm = solver.norm(d * model.newton_step())
-            floors = [
-                solver._at_rounding_floor(n, y_norm, condition, newton_norm, previous, dtype, tolerance)
-                for condition in model.condition_bounds()
-            ]
-            no_slope, convex, null_dim = model.checks()
-            proposed, is_newton = solver.propose(scaled_grad, scaled_hessian, model, radius)
-            # The floor test matters only for a step beyond the tolerance.
-            decided = (newton_norm <= tolerance) | (floors[0] == floors[1])
-            exact = decided & jnp.all(jnp.isfinite(proposed))
-            return exact, (newton_norm, floors[1], no_slope, convex, null_dim, proposed, is_newton)
-
-        def by_spectrum(operands):
-            _, scaled_grad, scaled_hessian, *_, y_norm, _, _ = operands
-            return read(model_spectrum(scaled_grad, scaled_hessian, 1 + y_norm), operands)[1]
-
-        def by_factor(operands):
-            model = model_factor(operands[1], operands[2])
-            exact, out = read(model, operands)
-            return model.usable & exact, out
-
-        operands = (dynamic, scaled_grad, scaled_hessian, radius, d, self.norm(y), state.newton_norm, tolerance)
-        if n in _FACTOR_SIZES:
-            out = cheap_unless(by_factor, by_spectrum, operands)
-        else:
-            out = by_spectrum(operands)
-        newton_norm, at_floor, no_slope, convex, null_dim, proposed, is_newton = out
-        step_small = (newton_norm <= tolerance) | at_floor
-        resolved = _resolved(hessian, tolerance)
-        converged = step_small & no_slope & convex & resolved
-        checks = Checks(step_small, at_floor & (newton_norm > tolerance), no_slope, convex, resolved, null_dim)
-        length = safe_norm(proposed)
-        proposed = d * proposed
-        if not self.always_accept:
-            limit = step_limit(y, proposed)
-            proposed, is_newton, length = proposed * limit, is_newton & (limit >= 1), length * limit
-        decrease = model_decrease(grad, hessian, proposed)
-        return _Plan(converged, newton_norm, proposed, is_newton, decrease, jnp.array(True), checks, length)
-
-    def _operator_plan(self, fn, y, args, options, grad, hessian, radius, state, dtype, tolerance) -> _Plan:
-        """Steps 2–3 from products H·v only (`_steihaug.py`), with the dense path's
-        semantics: the step is the Steihaug–Toint CG step; the Newton step is that CG
-        solution when it ends inside the region with its residual test met and no
-        negative curvature; and a point is a minimum when that Newton step is within
-        tolerance (or at the rounding floor), and a Lanczos estimate of H's smallest
-        eigenvalue from a fixed start is not negative beyond rounding.
-
-        What this evidence is: CG sees H only on the Krylov space of g, so "no negative
-        curvature" is a statement about that space; the Lanczos run from a start
-        independent of g covers another Krylov space, and its smallest Ritz value is
-        an upper bound on λmin(H) that converges to it, not a certificate. The dense
-        path's evidence uses every eigenvalue.
-
-        The block-Jacobi preconditioner's blocks are exact when `options` carries a
-        colouring of the blocks (`probe_weights`), else estimated.
-        """
-        del hessian
-        n = grad.shape[0]
-        length = 1 + self.norm(y)
-        _, hvp = chart_hvp(fn, y, args)
-        index = block_index(y)
-        blocks = block_diagonal(hvp, index, probe_weights(options, index.shape[0], grad.dtype), n, grad.dtype)
-        curvature_scale = jnp.max(jnp.abs(blocks), initial=0.0)
-        result = steihaug(
-            hvp,
-            grad,
-            radius,
-            precondition=BlockPreconditioner.from_blocks(index, blocks),
-            max_steps=self.cg_max_steps,
-            curvature_scale=curvature_scale,
-            length=length,
-        )
-        newton_norm = jnp.where(result.interior, self.norm(result.step), jnp.inf)
-        cap = jnp.sqrt(tolerance)
-        # The residual must be small against g as well, or the Newton step is not
-        # known to its own size (a slope along a flat direction leaves a residual
-        # that CG cannot remove).
-        solved = result.residual_norm <= jnp.maximum(cap * safe_norm(grad), result.rounding)
-        candidate = result.interior & solved & (newton_norm <= jnp.maximum(tolerance, cap))
-
-        def evidence():
-            smallest, largest, smallest_positive, lowest = lanczos_extremes(hvp, n, grad.dtype)
-            convex = smallest >= -FLAT_CURVATURE * n * jnp.finfo(grad.dtype).eps * jnp.abs(largest)
-            condition = safe_divide(jnp.abs(largest), smallest_positive)
-            condition = jnp.where(jnp.isfinite(smallest_positive), condition, 1)
-            at_floor = self._at_rounding_floor(
-                n, length - 1, condition, newton_norm, state.newton_norm, dtype, tolerance
-            )
-            step_small = (newton_norm <= tolerance) | at_floor
-            resolved = _resolved(largest, tolerance)
-            converged = convex & step_small & resolved
-            floor_only = at_floor & (newton_norm > tolerance)
-            checks = Checks(step_small, floor_only, jnp.array(True), convex, resolved, jnp.array(-1))
-            return converged, ~convex, lowest, smallest, checks
-
-        def no_evidence():
-            zero = jnp.zeros((), grad.dtype)
-            false = jnp.array(False)
-            # CG's solve failed its residual test (a slope CG cannot remove) or left the region.
-            checks = Checks(false, false, solved | ~result.interior, false, false, jnp.array(-1))
-            return false, false, jnp.zeros_like(grad), zero, checks
-
-        converged, saddle, lowest, lowest_curvature, checks = jax.lax.cond(candidate, evidence, no_evidence)
-        # At a saddle that g's Krylov space does not see (CG found the Newton step but
-        # Lanczos found negative curvature), step to the boundary along the negative
-        # Ritz direction, downhill, as the dense path's hard case does (the Ritz value
-        # is the Rayleigh quotient of its unit vector).
-        escape = radius * jnp.where(grad @ lowest > 0, -lowest, lowest)
-        proposed = jnp.where(saddle, escape, result.step)
-        grad_dot_step = jnp.where(saddle, grad @ escape, result.grad_dot_step)
-        curvature = jnp.where(saddle, radius**2 * lowest_curvature, result.curvature)
-        is_newton = result.interior & ~saddle
-        limit = step_limit(y, proposed)
-        proposed, is_newton = proposed * limit, is_newton & (limit >= 1)
-        decrease = -(limit * grad_dot_step + 0.5 * limit**2 * curvature)
-        finite = jnp.all(jnp.isfinite(blocks)) & jnp.all(jnp.isfinite(result.step)) & jnp.isfinite(decrease)
-        return _Plan(converged, newton_norm, proposed, is_newton, decrease, finite, checks, safe_norm(proposed))
-
     def _accept(self, state: ChartSolverState, f_eval, grad_eval, finite) -> tuple[Bool[Array, ""], Scalar]:
         """Step 1: whether `y_eval` is taken, and the radius after the step to it."""
         ratio = self._decrease_ratio(state, f_eval, grad_eval, finite)
@@ -494,7 +226,7 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         return accept, radius
 
     def _stop(
-        self, y, plan: _Plan, proposed, radius, model_finite, dtype, tolerance
+        self, y, plan: Plan, proposed, radius, model_finite, dtype, tolerance
     ) -> tuple[Bool[Array, ""], optx.RESULTS]:
         """Step 4: whether to stop, and the verdict on `y`. Stop at a minimum; or,
         without that evidence, when nothing is left to try: the radius has shrunk to
@@ -527,8 +259,10 @@ class AbstractChartSolver(optx.AbstractIterativeSolver):
         # trusted domain (pure methods take their step as it is: that is what makes
         # them pure). From a dense H, or from products H·v only (`uses_operator`).
         dtype, tolerance = self._tolerance(y, f.dtype)
-        plan = self._operator_plan if self.uses_operator(grad.shape[0]) else self._dense_plan
-        plan = plan(fn, y, args, options, grad, hessian, radius, state, dtype, tolerance)
+        if self.uses_operator(grad.shape[0]):
+            plan = operator_plan(self, fn, y, args, options, grad, radius, state.newton_norm, dtype, tolerance)
+        else:
+            plan = dense_plan(self, y, grad, hessian, radius, state.newton_norm, dtype, tolerance)
         model_finite = model_finite & plan.finite
         proposed = jnp.where(model_finite, plan.proposed, 0)
 

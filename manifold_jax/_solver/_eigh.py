@@ -6,7 +6,7 @@ of hard matrices (repeated, triple, zero, near-multiples of I, 1e-8-conditioned
 spectra), in float64 and float32 (`python benchmarks/eigh.py`). A 3×3 model is
 diagonalised at every step: with LAPACK that was the largest single cost of a step.
 Larger models are diagonalised only where a Cholesky
-factor cannot stand in for the spectrum (`_solver._dense_plan`).
+factor cannot stand in for the spectrum (`_dense_step.dense_plan`).
 """
 
 import jax

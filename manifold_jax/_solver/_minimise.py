@@ -14,7 +14,7 @@ from .._manifolds._interop import accepts_jaxlie
 from .._manifolds._manifold import tangent_dim
 from . import _compress as _compressed
 from ._adjoint import ImplicitAdjoint
-from ._chart_solver import NOT_A_MINIMUM
+from ._evidence import NOT_A_MINIMUM
 from ._least_squares import LevenbergMarquardt
 from ._losses import AbstractLoss
 from ._newton import Newton

@@ -14,7 +14,7 @@ step fits in the region; there a Cholesky factor (`model_factor`, `CholeskyModel
 gives the same step and, through its bounds on cond(H), the same evidence, for a
 fraction of an eigendecomposition past 3×3. It claims nothing it cannot prove: a
 factor that fails, or bounds that leave an eigenvalue possibly flat, or a step that
-does not fit, send the caller back to the spectrum (`_solver._dense_plan`).
+does not fit, send the caller back to the spectrum (`_dense_step.dense_plan`).
 
 **Scale.** Multiplying the objective by c > 0 multiplies g and H by c and changes no
 step. The computation honours that: H is divided by its largest entry before it is
@@ -149,7 +149,7 @@ def convergence_checks(spectrum: Spectrum) -> tuple[Bool[Array, ""], Bool[Array,
     minimum), and no curvature is negative beyond rounding (a saddle or a maximum).
     The third is the step's length: the Newton step within the solver's tolerance (the
     gradient small in the metric of the Hessian, the distance to the model's minimum
-    whatever the scale of f), which `_solver._dense_plan` checks with them."""
+    whatever the scale of f), which `_dense_step.dense_plan` checks with them."""
     no_slope = ~jnp.any((spectrum.eigenvalues == 0) & (spectrum.coefficients != 0))
     convex = jnp.all(spectrum.eigenvalues >= 0)
     return no_slope, convex
@@ -227,8 +227,8 @@ _FACTOR_MARGIN = 16.0
 class CholeskyModel(eqx.Module):
     """The model (g, H) read off a Cholesky factor of H / `scale`, for the common case
     of a positive definite H: the same Newton step, trust-region step and evidence as
-    `Spectrum` gives, without an eigendecomposition (`_solver.AbstractChartSolver.
-    _dense_plan` chooses between them).
+    `Spectrum` gives, without an eigendecomposition (`_dense_step.dense_plan` chooses
+    between them).
 
     Everything here holds only where `usable`: H's factor exists and its bounds on
     cond(H) put every eigenvalue a margin above the flat level, so that the spectrum
