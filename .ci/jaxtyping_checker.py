@@ -98,6 +98,9 @@ def main(argv: list[str]) -> int:
             "no:cacheprovider",
             "-n",
             "0",
+            # The whole subset, its slow tests too (not the default tier's `-m "not slow"`).
+            "-m",
+            "",
             "--jaxtyping-packages=manifold_jax,jaxtyping_checker.typechecker",
             *args,
         ],

@@ -32,12 +32,15 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def pytest_configure(config):
-    # The fast tier, `pytest -m "not slow"`, for a developer: a test is marked slow when it
-    # took 3 s or more, its compilation included, in a full run on 2 cores
-    # (`pytest --durations=0`); the times of both tiers are in benchmarks/NOTES.md, "The
-    # test tiers". Whole processes (the CLI's real SIGINTs, the notebooks, the distributed
-    # and sharded solves) are all slow.
-    config.addinivalue_line("markers", "slow: a test that takes 3 s or more (compilation included); see conftest.py")
+    # Two tiers. `pytest` runs the default one (pyproject's addopts carry
+    # `-m "not slow"`), within the few minutes a suite on 2 cores should take; `pytest
+    # -m slow` runs the rest, and CI (`.ci/run`) runs both, so nothing goes untested.
+    # `pytest -m ""` runs everything at once. A test is marked slow when it took 3 s or
+    # more, its compilation included, in a full run on 2 cores (`pytest -m "" --durations=0`);
+    # the times of both tiers are in benchmarks/NOTES.md, "The test tiers". Whole
+    # processes (the CLI's real SIGINTs, the notebooks, the distributed and sharded
+    # solves) are all slow.
+    config.addinivalue_line("markers", "slow: a test that takes 3 s or more (compilation included): run by `pytest -m slow` and CI, not by default")
 
 
 @pytest.fixture(autouse=True, scope="module")
