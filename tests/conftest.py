@@ -40,7 +40,10 @@ def pytest_configure(config):
     # the times of both tiers are in benchmarks/NOTES.md, "The test tiers". Whole
     # processes (the CLI's real SIGINTs, the notebooks, the distributed and sharded
     # solves) are all slow.
-    config.addinivalue_line("markers", "slow: a test that takes 3 s or more (compilation included): run by `pytest -m slow` and CI, not by default")
+    config.addinivalue_line(
+        "markers",
+        "slow: a test that takes 3 s or more (compilation included): run by `pytest -m slow` and CI, not by default",
+    )
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -25,7 +25,9 @@ from scipy.spatial.transform import Rotation
 from wahba import angle_between, cross_covariance, signed_singular_values, wahba_closed_form
 
 import manifold_jax as mj
+import manifold_jax._cli._fit_rotations as fit_rotations
 import manifold_jax._cli._main as cli
+import manifold_jax._cli._solve as cli_solve
 from manifold_jax.objectives import wahba_cost, wahba_data, wahba_uniqueness
 
 
@@ -41,7 +43,7 @@ def _run(*arguments, timeout=240):
 
 
 # Every in-process solve below uses chunks of 5 rows (and 256 steps, the default), so
-# that they share one compilation (`cli._compiled_solve` keeps it).
+# that they share one compilation (`_cli/_solve.py: compiled_solve` keeps it).
 _CHUNK = ("--chunk-size", 5)
 
 
@@ -295,7 +297,7 @@ def test_a_failed_write_leaves_the_previous_output(tmp_path, capsys, monkeypatch
         file.write(b"PK\x03\x04 half an archive")
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) if failure == "disk full" else KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "_save", failing)
+    monkeypatch.setattr(fit_rotations, "_save", failing)
     status, _, stderr = _main(capsys, "fit-rotations", tmp_path / "in.npz", "-o", tmp_path / "out.npz", *_CHUNK)
     lines = [line for line in stderr.splitlines() if not line.startswith("[")]  # not the progress bar
     assert len(lines) == 1, stderr
@@ -327,6 +329,7 @@ def test_interrupt_during_the_write(tmp_path):
     script = textwrap.dedent(
         f"""
         import sys
+        import manifold_jax._cli._fit_rotations as fit_rotations
         import manifold_jax._cli._main as cli
 
         def interrupted(file, arrays):
@@ -335,7 +338,7 @@ def test_interrupt_during_the_write(tmp_path):
             open({str(marker)!r}, "w").close()
             raise KeyboardInterrupt
 
-        cli._save = interrupted
+        fit_rotations._save = interrupted
         sys.exit(cli.main(["fit-rotations", {str(tmp_path / "in.npz")!r}, "-o", {str(tmp_path / "out.npz")!r}]))
         """
     )
@@ -527,5 +530,5 @@ def test_status_names_by_public_comparison():
 
     for name in ("successful", "nonlinear_max_steps_reached", "nonlinear_divergence", "nonfinite"):
         pick = lambda first: optx.RESULTS.where(first, getattr(optx.RESULTS, name), optx.RESULTS.successful)  # noqa: B023, E731
-        codes = jax.vmap(lambda first: cli._result_codes(pick(first)))(jnp.array([True, False]))
-        assert list(cli._result_names(np.asarray(codes))) == [name, "successful"]
+        codes = jax.vmap(lambda first: cli_solve.result_codes(pick(first)))(jnp.array([True, False]))
+        assert list(cli_solve.result_names(np.asarray(codes))) == [name, "successful"]

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import manifold_jax as mj
+import manifold_jax._cli._fit_rotations as fit_rotations
 import manifold_jax._cli._main as cli
 from manifold_jax import g2o
 from manifold_jax._problems._coupled import PoseGraph
@@ -124,7 +125,7 @@ def test_a_swallowed_interrupt_still_stops_the_rename(tmp_path, capsys, monkeypa
     source = _inputs(tmp_path)
     previous = b"the previous OUT.npz"
     (tmp_path / "out.npz").write_bytes(previous)
-    saved = cli._save
+    saved = fit_rotations._save
 
     def swallowing(file, arrays):
         saved(file, arrays)  # the whole new file, ready to be renamed
@@ -133,7 +134,7 @@ def test_a_swallowed_interrupt_still_stops_the_rename(tmp_path, capsys, monkeypa
         except KeyboardInterrupt:
             pass
 
-    monkeypatch.setattr(cli, "_save", swallowing)
+    monkeypatch.setattr(fit_rotations, "_save", swallowing)
     handler = signal.getsignal(signal.SIGINT)
     status, _, stderr = _main(capsys, "fit-rotations", source, "-o", tmp_path / "out.npz", *_CHUNK)
     assert status == 130 and stderr.strip().splitlines()[-1] == "manifold-jax: interrupted", stderr

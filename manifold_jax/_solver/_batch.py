@@ -22,7 +22,7 @@ Why each layer is what it is:
   the solver's working memory of one chunk at a time. A side effect is welcome: each
   chunk's loop stops at *its* slowest problem, not the batch's. (A host loop over
   jitted chunks is what the command line uses instead, to stream files larger than
-  the device and to report progress; see `_cli/_main.py`.)
+  the device and to report progress; see `_cli/_solve.py`.)
 - **Padding** (to D · K · chunk problems) repeats the *last* problem, never zeros:
   zeros can be an invalid problem (a NaN, a singular Hessian), while a copy of a real
   one is exactly as well posed as the original, and it usually lands in the
