@@ -19,10 +19,11 @@ _FACTOR_SIZES = range(4, JACOBI_MAX_SIZE + 1)
 
 
 def dense_plan(solver, y, grad, hessian, radius, previous_newton_norm, dtype, tolerance) -> Plan:
-    """Steps 2–3 of `solver` (an `AbstractChartSolver`) from the dense model: read the Newton step, the evidence of a minimum
-    and the trust-region step off the model once, all in Jacobi-scaled coordinates,
-    so that a chart whose coordinates are curved on very different scales (a pose's
-    rotation about a far-off origin) is judged by the problem's own conditioning.
+    """Steps 2–3 of `solver` (an `AbstractChartSolver`) from the dense model: read the
+    Newton step, the evidence of a minimum and the trust-region step off the model
+    once, all in Jacobi-scaled coordinates, so that a chart whose coordinates are
+    curved on very different scales (a pose's rotation about a far-off origin) is
+    judged by the problem's own conditioning.
 
     The model is read off its eigendecomposition (`Spectrum`), or, past the 3×3
     closed form, off a Cholesky factor (`CholeskyModel`) wherever that gives the

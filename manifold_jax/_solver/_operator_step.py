@@ -22,12 +22,12 @@ from ._trust_region import FLAT_CURVATURE
 
 def operator_plan(solver, fn, y, args, options, grad, radius, previous_newton_norm, dtype, tolerance) -> Plan:
     """Steps 2–3 of `solver` (an `AbstractChartSolver`) from products H·v only
-    (`_steihaug.py`), with the dense path's
-    semantics: the step is the Steihaug–Toint CG step; the Newton step is that CG
-    solution when it ends inside the region with its residual test met and no
-    negative curvature; and a point is a minimum when that Newton step is within
-    tolerance (or at the rounding floor), and a Lanczos estimate of H's smallest
-    eigenvalue from a fixed start is not negative beyond rounding.
+    (`_steihaug.py`), with the dense path's semantics: the step is the
+    Steihaug–Toint CG step; the Newton step is that CG solution when it ends inside
+    the region with its residual test met and no negative curvature; and a point is a
+    minimum when that Newton step is within tolerance (or at the rounding floor), and
+    a Lanczos estimate of H's smallest eigenvalue from a fixed start is not negative
+    beyond rounding.
 
     What this evidence is: CG sees H only on the Krylov space of g, so "no negative
     curvature" is a statement about that space; the Lanczos run from a start
