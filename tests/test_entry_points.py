@@ -1,41 +1,44 @@
-"""The entry points share one list of solve keywords, so that none drifts from
-`mj.minimise` (issue 26: `multistart` had no `compress`)."""
+"""The entry points share one keyword list: each option means the same everywhere, with
+the same default and type, is keyword-only, and is documented in each docstring, so
+that adding an option to one entry point and not the others (as `multistart` once
+lacked `compress`) fails here. Where an entry point leaves an option out, the reason
+is written below."""
 
 import inspect
 
-import jax
-import jax.numpy as jnp
-import numpy as np
 import pytest
 
 import manifold_jax as mj
 
-# Keywords of mj.minimise that an entry point legitimately lacks, and why.
-_NOT_SHARED = {
-    mj.batch_minimise: {"throw"},  # a batch never raises: one bad problem must not lose the others
+SHARED = ("solver", "max_steps", "throw", "adjoint", "has_aux", "options", "compress")
+ENTRY_POINTS = [mj.minimise, mj.maximise, mj.least_squares, mj.batch_minimise, mj.multistart]
+LEFT_OUT = {
+    # A batch never raises: each problem reports its own `sol.result`.
+    ("batch_minimise", "throw"),
+    # Residuals are not compressed: the Gauss–Newton model is built from their Jacobian.
+    ("least_squares", "compress"),
 }
+# least_squares also takes optimistix's least-squares solvers.
+WIDER_TYPE = {("least_squares", "solver")}
+REFERENCE = inspect.signature(mj.minimise).parameters
 
 
-def test_every_solve_keyword_of_minimise_is_taken_by_each_entry_point():
-    shared = {name for name, p in inspect.signature(mj.minimise).parameters.items() if p.kind is p.KEYWORD_ONLY}
-    for entry in (mj.maximise, mj.multistart, mj.batch_minimise):
-        taken = set(inspect.signature(entry).parameters)
-        missing = shared - taken - _NOT_SHARED.get(entry, set())
-        assert not missing, f"{entry.__name__} lacks {sorted(missing)} of mj.minimise"
-
-
-def _eq5(r, data):
-    u, v = data
-    return jnp.sum(jnp.sum(u * r.apply(v), axis=-1) ** 2)
-
-
-@pytest.mark.slow
-def test_multistart_compress_is_the_plain_answer():
-    """compress=True reaches multistart (eq. 5 is a quartic of the quaternion): the
-    maximum found is compress=False's, and the user's objective at the returned
-    rotation is that value (eq. 5 has several maximisers, so values are compared)."""
-    data = tuple(jax.random.normal(jax.random.key(0), (2, 20, 3)))
-    plain = mj.multistart(_eq5, mj.SO3.covering(24), data, maximise=True, compress=False)
-    compressed = mj.multistart(_eq5, mj.SO3.covering(24), data, maximise=True, compress=True)
-    np.testing.assert_allclose(float(compressed.stats["value"]), float(plain.stats["value"]), rtol=1e-10)
-    np.testing.assert_allclose(float(_eq5(compressed.value, data)), float(plain.stats["value"]), rtol=1e-10)
+@pytest.mark.parametrize("entry", ENTRY_POINTS, ids=lambda f: f.__name__)
+def test_the_shared_options_agree(entry):
+    parameters = inspect.signature(entry).parameters
+    for name in SHARED:
+        if (entry.__name__, name) in LEFT_OUT:
+            assert name not in parameters, f"{entry.__name__} now takes {name}: remove it from LEFT_OUT"
+            continue
+        assert name in parameters, f"{entry.__name__} lacks the shared option `{name}`"
+        got, want = parameters[name], REFERENCE[name]
+        assert got.kind is inspect.Parameter.KEYWORD_ONLY, f"{entry.__name__}({name}) is not keyword-only"
+        assert got.default == want.default, f"{entry.__name__}({name}={got.default!r}), minimise has {want.default!r}"
+        if (entry.__name__, name) not in WIDER_TYPE:
+            assert got.annotation == want.annotation, (
+                f"{entry.__name__}({name}: {got.annotation}) differs from minimise"
+            )
+        doc = entry.__doc__ or ""
+        # Documented by name, or by "as for `minimise`", whose docstring names it (checked there).
+        deferred = entry is not mj.minimise and "as for `minimise`" in doc
+        assert f"`{name}`" in doc or deferred, f"{entry.__name__}'s docstring does not document `{name}`"

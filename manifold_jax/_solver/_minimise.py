@@ -146,6 +146,9 @@ def minimise(
     - `throw`: raise on failure (`True`), or report it in `sol.result` (`False`; use
         this under `vmap` so that one failing problem does not stop the others).
     - `adjoint`: how to differentiate the solution; default `mj.ImplicitAdjoint()`.
+    - `has_aux`: `fn` returns `(value, aux)`; `sol.aux` is the aux at the solution.
+    - `options`: passed to the solver at every step, as optimistix does; `mj.Newton`
+        reads `"block_colouring"` on its Hessian-vector path (its `hessian` argument).
     - `compress`: solve an exact fixed-size form of `fn` when `fn` is a polynomial of
         degree ≤ 4 in the point's leaves (a sum of squared distances of rotated points,
         say), so that each step costs the same for 20 points or 2000. `None`
