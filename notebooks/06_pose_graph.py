@@ -237,11 +237,12 @@ print("successful:", bool(sol.result == optx.RESULTS.successful))
 assert sol.result == optx.RESULTS.successful
 f_min = float(sol.stats["value"])
 recorded = np.array(history)
-# One record per step, the first at the start, the last at the solution; a step is accepted
-# only where it decreases f.
+# One record per step, the first at the start, the last at the solution. A step is accepted
+# where it decreases f, or, once the decrease is below what f's rounding can register,
+# where the gradient shrank: f may then rise by its rounding, no more.
 assert len(recorded) == int(sol.stats["num_steps"]) and recorded[-1, 0] == f_min
 assert np.isclose(recorded[0, 0], numpy_cost(matrices(start)), rtol=1e-12)
-assert np.all(np.diff(recorded[:, 0]) <= 0)
+assert np.all(np.diff(recorded[:, 0]) <= 100 * np.finfo(np.float64).eps * f_min)
 # Faster than linear: each ratio |g_k+1| / |g_k| far below the one before, until |g|
 # reaches the rounding level of f's gradient (f's rounding, eps·f, over √n coordinates,
 # with room to spare): a last step there only confirms the floor.
